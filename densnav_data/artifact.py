@@ -1,0 +1,131 @@
+"""Self-describing artifact files: named numpy arrays plus a JSON header, in one ``.npz``.
+
+Operator models, controllers and other small results are stored this way. The header always
+holds ``schema`` (``"densnav.<kind>"``), ``schema_version`` and whatever the kind adds (dictionary
+spec, provenance...). Files are written atomically (temporary file, then rename), so a crash
+never leaves a half-written artifact, and read with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError
+
+_HEADER_KEY = "__header__"
+
+
+@dataclass
+class Artifact:
+    """An artifact read from disk: its JSON ``header`` and its ``arrays``."""
+
+    header: dict[str, Any]
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    path: Path | None = None
+
+    def array(self, name: str) -> np.ndarray:
+        """The array ``name``, or a :class:`DensnavError` naming the file and the missing key."""
+        try:
+            return self.arrays[name]
+        except KeyError:
+            raise DensnavError(
+                f"{self.path}: artifact of kind {self.header.get('schema')!r} has no array "
+                f"{name!r} (has {sorted(self.arrays)})"
+            ) from None
+
+
+def write_artifact(
+    path: str | os.PathLike,
+    kind: str,
+    header: dict[str, Any],
+    arrays: dict[str, np.ndarray],
+    *,
+    schema_version: int = 1,
+    overwrite: bool = True,
+) -> Path:
+    """Write an artifact of ``kind`` to ``path`` (``.npz``), atomically.
+
+    Parameters
+    ----------
+    path
+        Destination file.
+    kind
+        Artifact kind, e.g. ``"operator_model"`` or ``"controller"``.
+    header
+        JSON-serialisable metadata.
+    arrays
+        Named numeric arrays.
+    schema_version
+        Version of this kind's layout.
+    overwrite
+        If False and ``path`` exists, raise :class:`DensnavError`.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise DensnavError(f"{path}: already exists (pass overwrite=True / --overwrite)")
+    if _HEADER_KEY in arrays:
+        raise DensnavError(f"artifact array name {_HEADER_KEY!r} is reserved")
+    full_header = {"schema": f"densnav.{kind}", "schema_version": schema_version, **header}
+    try:
+        blob = json.dumps(full_header, sort_keys=True, allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise DensnavError(f"{path}: header is not JSON-serialisable: {exc}") from exc
+    payload = {name: np.asarray(a) for name, a in arrays.items()}
+    for name, a in payload.items():
+        if a.dtype == object:
+            raise DensnavError(f"{path}: array {name!r} has dtype object; only numeric arrays")
+    payload[_HEADER_KEY] = np.frombuffer(blob, dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **payload)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_artifact(
+    path: str | os.PathLike, kind: str, *, max_schema_version: int = 1
+) -> Artifact:
+    """Read and validate an artifact of ``kind``.
+
+    Raises
+    ------
+    DensnavError
+        If the file is missing, not an artifact, of another kind, or of a newer schema version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DensnavError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if _HEADER_KEY not in npz.files:
+                raise DensnavError(f"{path}: not a densnav artifact (no header)")
+            header = json.loads(npz[_HEADER_KEY].tobytes().decode())
+            arrays = {k: npz[k] for k in npz.files if k != _HEADER_KEY}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        if isinstance(exc, DensnavError):
+            raise
+        raise DensnavError(f"{path}: not a readable densnav artifact ({exc})") from exc
+    expected = f"densnav.{kind}"
+    if header.get("schema") != expected:
+        raise DensnavError(f"{path}: expected a {expected!r} artifact, found {header.get('schema')!r}")
+    version = header.get("schema_version")
+    if not isinstance(version, int) or version > max_schema_version:
+        raise DensnavError(
+            f"{path}: {expected} schema version {version!r} is not supported "
+            f"(this densnav reads <= {max_schema_version})"
+        )
+    return Artifact(header=header, arrays=arrays, path=path)

@@ -1,0 +1,1 @@
+"""One module per ``densnav`` subcommand, each exposing ``register(subparsers)``."""

@@ -1,0 +1,16 @@
+"""`densnav bench` (placeholder until its issue lands; replace this module wholesale)."""
+
+from __future__ import annotations
+
+import argparse
+
+from densnav_data.errors import DensnavError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bench", help="(not yet available)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    raise DensnavError("'bench' is not available yet")

@@ -1,0 +1,16 @@
+"""`densnav evaluate` (placeholder until its issue lands; replace this module wholesale)."""
+
+from __future__ import annotations
+
+import argparse
+
+from densnav_data.errors import DensnavError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("evaluate", help="(not yet available)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    raise DensnavError("'evaluate' is not available yet")
