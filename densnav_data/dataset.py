@@ -1,0 +1,564 @@
+"""Trajectory datasets: a zarr v3 store in the "replay buffer" layout (DESIGN section 2).
+
+Layout::
+
+    OUT.zarr/
+      data/x     (T, n)  float64   state x(t_k)
+      data/u     (T, m)  float64   input in effect at t_k (see ``sampling`` below)
+      data/xdot  (T, n)  float64   time derivative of x at t_k (MuJoCo qvel); absent for logs
+      data/t     (T,)    float64   sample time t_k within its episode
+      meta/episode_ends (E,) int64 episode k is rows ends[k-1]:ends[k] (ends[-1] = 0)
+
+Root attributes: ``schema = "densnav.trajectories"``, ``schema_version = 1``, ``dt``,
+``state_names``/``state_units``, ``control_names``/``control_units``, ``domain`` (box),
+``robot`` (name, model hash, ...), ``excitation``, ``initial``, ``seed``, ``sampling``
+(``"end_of_hold"`` for MuJoCo collection), ``control_hold``, ``xdot_source``, ``status``
+(``"writing"`` | ``"complete"`` | ``"interrupted"``) and ``provenance`` (package versions...).
+
+Crash safety: the writer appends data rows BEFORE the episode ends that commit them, and zarr's
+local store writes every file atomically, so a store killed mid-write opens and holds every
+episode whose end was recorded; rows past ``episode_ends[-1]`` are an uncommitted tail and are
+ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError, check_finite
+from densnav_data.geometry import Box
+
+SCHEMA = "densnav.trajectories"
+SCHEMA_VERSION = 1
+CHUNK_ROWS = 65536
+DATA_ARRAYS = ("x", "u", "xdot", "t")
+SAMPLINGS = ("end_of_hold", "start_of_hold", "unknown")
+
+
+def _compressors():
+    from zarr.codecs import BloscCodec, BloscShuffle
+
+    return [BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.bitshuffle)]
+
+
+def _is_zarr_store(path: Path) -> bool:
+    return (path / "zarr.json").is_file() or (path / ".zgroup").is_file()
+
+
+# ============================================================================ reading
+@dataclass
+class Chunk:
+    """A block of whole episodes: rows of ``x, u, xdot (or None), t`` and their episode index."""
+
+    x: np.ndarray
+    u: np.ndarray
+    xdot: np.ndarray | None
+    t: np.ndarray
+    episode_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+class TrajectoryDataset:
+    """A validated, read-only view of a trajectory dataset. Use :meth:`open`."""
+
+    def __init__(self, path: Path, group: Any, attrs: dict, ends: np.ndarray) -> None:
+        self.path = path
+        self._group = group
+        self.attrs = attrs
+        self.episode_ends = ends
+        self._cache: dict[str, np.ndarray | None] = {}
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def open(cls, path: str | Path, check_values: bool = True) -> TrajectoryDataset:
+        """Open and validate the dataset at ``path``.
+
+        Parameters
+        ----------
+        path
+            A zarr store written by :class:`DatasetWriter` (or an importer).
+        check_values
+            Also scan every committed row for NaN/Inf (default; one pass in chunks).
+
+        Raises
+        ------
+        DensnavError
+            Missing or non-zarr path, another schema or version, missing arrays, bad shapes,
+            episode_ends not increasing or past the data length, mismatched lengths,
+            NaN/Inf values, dt <= 0.
+        """
+        import zarr
+
+        p = Path(path)
+        if not p.exists():
+            raise DensnavError(f"{p}: no such dataset")
+        if not p.is_dir() or not _is_zarr_store(p):
+            raise DensnavError(f"{p}: not a zarr store (expected a directory with zarr.json)")
+        try:
+            group = zarr.open_group(str(p), mode="r")
+        except Exception as exc:  # noqa: BLE001 - any zarr failure is a bad store
+            raise DensnavError(
+                f"{p}: not a readable zarr group ({type(exc).__name__}: {exc})"
+            ) from exc
+        attrs = dict(group.attrs)
+        schema = attrs.get("schema")
+        if schema != SCHEMA:
+            raise DensnavError(
+                f"{p}: not a densnav trajectory dataset (schema {schema!r}, expected {SCHEMA!r})"
+            )
+        version = attrs.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise DensnavError(
+                f"{p}: schema_version {version!r} is not supported "
+                f"(this densnav reads version {SCHEMA_VERSION})"
+            )
+        dt = attrs.get("dt")
+        if (
+            not isinstance(dt, int | float)
+            or isinstance(dt, bool)
+            or not math.isfinite(dt)
+            or dt <= 0
+        ):
+            raise DensnavError(f"{p}: attribute dt must be a finite number > 0, got {dt!r}")
+        for key in ("state_names", "control_names"):
+            names = attrs.get(key)
+            if not isinstance(names, list) or not names:
+                raise DensnavError(f"{p}: attribute {key} must be a non-empty list, got {names!r}")
+        for key in ("x", "u", "t"):
+            if f"data/{key}" not in group:
+                raise DensnavError(f"{p}: missing array data/{key}")
+        if "meta/episode_ends" not in group:
+            raise DensnavError(f"{p}: missing array meta/episode_ends")
+        arrays = {k: group[f"data/{k}"] for k in DATA_ARRAYS if f"data/{k}" in group}
+        n_state = len(attrs.get("state_names", []))
+        n_inputs = len(attrs.get("control_names", []))
+        expect = {"x": (2, n_state), "u": (2, n_inputs), "xdot": (2, n_state), "t": (1, None)}
+        for k, a in arrays.items():
+            ndim, width = expect[k]
+            if a.ndim != ndim or (width is not None and a.shape[1] != width):
+                want = "(T,)" if ndim == 1 else f"(T, {width})"
+                raise DensnavError(f"{p}: data/{k} has shape {a.shape}, expected {want}")
+        ends_arr = group["meta/episode_ends"]
+        if ends_arr.ndim != 1 or not np.issubdtype(ends_arr.dtype, np.integer):
+            raise DensnavError(
+                f"{p}: meta/episode_ends must be a 1-D integer array, got shape {ends_arr.shape} "
+                f"dtype {ends_arr.dtype}"
+            )
+        ends = np.asarray(ends_arr[:], dtype=np.int64)
+        if ends.size:
+            steps = np.diff(np.concatenate([[0], ends]))
+            if np.any(steps <= 0):
+                k = int(np.flatnonzero(steps <= 0)[0])
+                raise DensnavError(
+                    f"{p}: meta/episode_ends must be strictly increasing and positive; entry {k} "
+                    f"is {int(ends[k])} after {int(ends[k - 1]) if k else 0}"
+                )
+        n = int(ends[-1]) if ends.size else 0
+        for k, a in arrays.items():
+            if a.shape[0] < n:
+                raise DensnavError(
+                    f"{p}: meta/episode_ends reaches row {n} but data/{k} has only "
+                    f"{a.shape[0]} rows"
+                )
+        if attrs.get("status") == "complete":
+            lengths = {k: a.shape[0] for k, a in arrays.items()}
+            if len(set(lengths.values()) | {n}) > 1:
+                desc = ", ".join(f"data/{k} {v}" for k, v in lengths.items())
+                raise DensnavError(f"{p}: mismatched lengths ({desc}; episode_ends[-1] {n})")
+        ds = cls(p, group, attrs, ends)
+        if check_values:
+            for chunk in ds.iter_chunks():
+                for name in ("x", "u", "xdot", "t"):
+                    val = getattr(chunk, name)
+                    if val is not None:
+                        check_finite(f"data/{name}", val, where=str(p))
+        return ds
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def dt(self) -> float:
+        return float(self.attrs["dt"])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.episode_ends[-1]) if self.episode_ends.size else 0
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode_ends.size)
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        return np.diff(np.concatenate([[0], self.episode_ends])).astype(np.int64)
+
+    @property
+    def has_xdot(self) -> bool:
+        return "data/xdot" in self._group
+
+    @property
+    def state_names(self) -> list[str]:
+        return list(self.attrs["state_names"])
+
+    @property
+    def control_names(self) -> list[str]:
+        return list(self.attrs["control_names"])
+
+    @property
+    def n_state(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.control_names)
+
+    @property
+    def box(self) -> Box | None:
+        d = self.attrs.get("domain")
+        return Box.from_dict(d) if d else None
+
+    @property
+    def robot_name(self) -> str | None:
+        robot = self.attrs.get("robot") or {}
+        return robot.get("name")
+
+    @property
+    def sampling(self) -> str:
+        return str(self.attrs.get("sampling", "unknown"))
+
+    @property
+    def status(self) -> str:
+        return str(self.attrs.get("status", "unknown"))
+
+    # ------------------------------------------------------------------ arrays
+    def _full(self, key: str) -> np.ndarray | None:
+        if key not in self._cache:
+            name = f"data/{key}"
+            self._cache[key] = (
+                np.asarray(self._group[name][: self.n_samples]) if name in self._group else None
+            )
+        return self._cache[key]
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._full("x")
+
+    @property
+    def u(self) -> np.ndarray:
+        return self._full("u")
+
+    @property
+    def xdot(self) -> np.ndarray | None:
+        return self._full("xdot")
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._full("t")
+
+    @property
+    def episode_ids(self) -> np.ndarray:
+        """Episode index of every row, (n_samples,)."""
+        return np.repeat(np.arange(self.n_episodes), self.episode_lengths)
+
+    def _rows(self, start: int, stop: int) -> dict[str, np.ndarray | None]:
+        out = {}
+        for key in DATA_ARRAYS:
+            name = f"data/{key}"
+            out[key] = np.asarray(self._group[name][start:stop]) if name in self._group else None
+        return out
+
+    def episode(self, k: int) -> dict[str, np.ndarray | None]:
+        """Arrays ``x, u, xdot (or None), t`` of episode ``k``."""
+        if not -self.n_episodes <= k < self.n_episodes:
+            raise DensnavError(f"{self.path}: episode {k} out of range (0..{self.n_episodes - 1})")
+        k %= self.n_episodes
+        return self._rows(int(self.episode_starts[k]), int(self.episode_ends[k]))
+
+    def chunk_groups(self, rows: int = CHUNK_ROWS) -> list[tuple[int, int]]:
+        """Episode ranges ``(first, last + 1)`` of at most ``rows`` rows (at least one episode)."""
+        if rows <= 0:
+            raise DensnavError(f"chunk rows must be > 0, got {rows}")
+        groups, first = [], 0
+        starts, ends = self.episode_starts, self.episode_ends
+        while first < self.n_episodes:
+            limit = starts[first] + rows
+            last = int(np.searchsorted(ends, limit, side="right"))
+            last = max(last, first + 1)
+            groups.append((first, last))
+            first = last
+        return groups
+
+    def iter_chunks(self, rows: int = CHUNK_ROWS) -> Iterator[Chunk]:
+        """Yield :class:`Chunk` blocks of whole episodes, at most ``rows`` rows (or one episode)."""
+        starts, ends = self.episode_starts, self.episode_ends
+        for first, last in self.chunk_groups(rows):
+            a, b = int(starts[first]), int(ends[last - 1])
+            arr = self._rows(a, b)
+            ids = np.repeat(np.arange(first, last), self.episode_lengths[first:last])
+            yield Chunk(arr["x"], arr["u"], arr["xdot"], arr["t"], ids)
+
+    def to_dask(self, rows: int = CHUNK_ROWS) -> dict[str, Any]:
+        """Dask arrays (``da.from_zarr``) of the committed rows, blocks made of whole episodes.
+
+        Returns a dict with keys ``x, u, t``, ``xdot`` when present, and ``episode_ids``.
+        """
+        import dask.array as da
+
+        groups = self.chunk_groups(rows)
+        sizes = tuple(
+            int(self.episode_ends[b - 1] - self.episode_starts[a]) for a, b in groups
+        ) or (0,)
+        out: dict[str, Any] = {}
+        for key in DATA_ARRAYS:
+            name = f"data/{key}"
+            if name not in self._group:
+                continue
+            arr = da.from_zarr(self._group[name])[: self.n_samples]
+            chunks = (sizes,) + tuple((s,) for s in arr.shape[1:])
+            out[key] = arr.rechunk(chunks)
+        out["episode_ids"] = da.from_array(self.episode_ids, chunks=(sizes,))
+        return out
+
+    def summary(self) -> str:
+        """A few human-readable lines describing the dataset."""
+        lengths = self.episode_lengths
+        lines = [
+            f"{self.path}: {self.n_episodes} episodes, {self.n_samples} samples, "
+            f"dt = {self.dt:g} s, status {self.status}",
+            f"  state {self.state_names}  controls {self.control_names}  xdot: "
+            f"{self.attrs.get('xdot_source', 'yes') if self.has_xdot else 'absent'}",
+        ]
+        if self.n_episodes:
+            lines.append(
+                f"  episode length min/mean/max = "
+                f"{lengths.min()}/{lengths.mean():.1f}/{lengths.max()}"
+            )
+        robot = self.attrs.get("robot") or {}
+        if robot:
+            lines.append(
+                f"  robot {robot.get('name')} (model sha256 {str(robot.get('model_hash'))[:12]})"
+            )
+        box = self.box
+        if box is not None:
+            lines.append(f"  domain lo={list(box.lo)} hi={list(box.hi)}")
+        return "\n".join(lines)
+
+
+# ============================================================================ writing
+def prepare_output(path: str | Path, overwrite: bool) -> Path:
+    """Check that ``path`` may receive a new dataset; remove an old store when ``overwrite``.
+
+    Refuses an existing path unless ``overwrite``; even then only a zarr store or an empty
+    directory is removed (never an arbitrary file or folder).
+    """
+    p = Path(path)
+    if p.exists():
+        empty_dir = p.is_dir() and not any(p.iterdir())
+        is_store = p.is_dir() and _is_zarr_store(p)
+        if not overwrite and not empty_dir:
+            what = "a dataset" if is_store else "something"
+            raise DensnavError(f"{p}: already holds {what}; pass --overwrite to replace it")
+        if not (is_store or empty_dir):
+            raise DensnavError(f"{p}: exists and is not a zarr store; refusing to overwrite it")
+        shutil.rmtree(p)
+    return p
+
+
+class DatasetWriter:
+    """Append episodes to a new trajectory dataset.
+
+    Episodes are buffered and flushed once the buffer holds at least ``chunk_rows`` rows (and at
+    :meth:`close`); each flush writes the data rows first, then the episode ends that commit them.
+
+    Parameters
+    ----------
+    path
+        Output store (``*.zarr``). An existing path is refused unless ``overwrite``.
+    state_names, control_names
+        Names of the state and input columns (n and m).
+    dt
+        Sampling period (s), > 0.
+    has_xdot
+        Whether episodes carry ``xdot``.
+    attrs
+        Further root attributes (robot, excitation, seed, provenance, sampling...). Must be
+        JSON-able.
+    state_units, control_units
+        Units per column (default ``""``).
+    box
+        Domain of the state, recorded as ``domain``.
+    chunk_rows
+        Rows per zarr chunk (and minimum flush size).
+    overwrite
+        Replace an existing dataset at ``path``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        state_names: list[str],
+        control_names: list[str],
+        dt: float,
+        has_xdot: bool = True,
+        attrs: dict | None = None,
+        state_units: list[str] | None = None,
+        control_units: list[str] | None = None,
+        box: Box | None = None,
+        chunk_rows: int = CHUNK_ROWS,
+        overwrite: bool = False,
+    ) -> None:
+        import zarr
+
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
+            raise DensnavError(f"dt must be a finite number > 0, got {dt!r}")
+        if chunk_rows <= 0:
+            raise DensnavError(f"chunk_rows must be > 0, got {chunk_rows}")
+        self.n = len(state_names)
+        self.m = len(control_names)
+        if box is not None:
+            box.check_dim(self.n, "dataset domain")
+        self.path = prepare_output(path, overwrite)
+        self.has_xdot = has_xdot
+        self.chunk_rows = int(chunk_rows)
+        sampling = (attrs or {}).get("sampling", "unknown")
+        if sampling not in SAMPLINGS:
+            raise DensnavError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+        root_attrs = {
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "dt": float(dt),
+            "state_names": list(state_names),
+            "state_units": list(state_units or [""] * self.n),
+            "control_names": list(control_names),
+            "control_units": list(control_units or [""] * self.m),
+            "domain": box.to_dict() if box is not None else None,
+            "sampling": sampling,
+            "status": "writing",
+        } | {k: v for k, v in (attrs or {}).items() if k != "sampling"}
+        self._root = zarr.open_group(str(self.path), mode="w-", zarr_format=3)
+        self._root.attrs.update(root_attrs)
+        data = self._root.require_group("data")
+        meta = self._root.require_group("meta")
+        widths = {"x": self.n, "u": self.m, "xdot": self.n, "t": None}
+        self._arrays = {}
+        for key, width in widths.items():
+            if key == "xdot" and not has_xdot:
+                continue
+            shape = (0,) if width is None else (0, width)
+            chunks = (self.chunk_rows,) if width is None else (self.chunk_rows, width)
+            self._arrays[key] = data.create_array(
+                key,
+                shape=shape,
+                chunks=chunks,
+                dtype="float64",
+                compressors=_compressors(),
+                fill_value=0.0,
+            )
+        self._ends = meta.create_array(
+            "episode_ends", shape=(0,), chunks=(65536,), dtype="int64", fill_value=0
+        )
+        self._buffer: list[dict[str, np.ndarray]] = []
+        self._buffer_rows = 0
+        self.n_rows = 0
+        self.n_episodes = 0
+        self.closed = False
+
+    # ------------------------------------------------------------------ appending
+    def append_episode(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        xdot: np.ndarray | None = None,
+        t: np.ndarray | None = None,
+    ) -> None:
+        """Buffer one episode (rows of ``x (T, n)``, ``u (T, m)``, ``xdot (T, n)``, ``t (T,)``).
+
+        ``t`` defaults to ``(k + 1) dt``. Empty episodes are refused (episode ends increase
+        strictly).
+        """
+        if self.closed:
+            raise DensnavError(f"{self.path}: writer is closed")
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        T = x.shape[0] if x.ndim == 2 else -1
+        if x.ndim != 2 or x.shape[1] != self.n or T == 0:
+            raise DensnavError(f"episode x must have shape (T>0, {self.n}), got {x.shape}")
+        if u.shape != (T, self.m):
+            raise DensnavError(f"episode u must have shape ({T}, {self.m}), got {u.shape}")
+        rows = {"x": x, "u": u}
+        if self.has_xdot:
+            if xdot is None:
+                raise DensnavError("episode xdot is required (dataset was created with xdot)")
+            xdot = np.asarray(xdot, dtype=np.float64)
+            if xdot.shape != (T, self.n):
+                raise DensnavError(
+                    f"episode xdot must have shape ({T}, {self.n}), got {xdot.shape}"
+                )
+            rows["xdot"] = xdot
+        if t is None:
+            t = (np.arange(T) + 1.0) * float(self._root.attrs["dt"])
+        t = np.asarray(t, dtype=np.float64).reshape(-1)
+        if t.shape != (T,):
+            raise DensnavError(f"episode t must have shape ({T},), got {t.shape}")
+        rows["t"] = t
+        for name, val in rows.items():
+            check_finite(
+                name, val, where=f"{self.path} episode {self.n_episodes + len(self._buffer)}"
+            )
+        self._buffer.append(rows)
+        self._buffer_rows += T
+        if self._buffer_rows >= self.chunk_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write buffered episodes: data rows first, then their episode ends."""
+        if not self._buffer:
+            return
+        start = self.n_rows
+        stop = start + self._buffer_rows
+        for key, arr in self._arrays.items():
+            block = np.concatenate([ep[key] for ep in self._buffer], axis=0)
+            arr.resize((stop,) + arr.shape[1:])
+            arr[start:stop] = block
+        lengths = np.array([ep["x"].shape[0] for ep in self._buffer], dtype=np.int64)
+        ends = start + np.cumsum(lengths)
+        e0 = self.n_episodes
+        self._ends.resize((e0 + ends.size,))
+        self._ends[e0:] = ends
+        self.n_rows = stop
+        self.n_episodes += ends.size
+        self._buffer.clear()
+        self._buffer_rows = 0
+
+    def update_attrs(self, **attrs: Any) -> None:
+        """Add or replace root attributes (JSON-able)."""
+        self._root.attrs.update(attrs)
+
+    def close(self, status: str = "complete", **attrs: Any) -> None:
+        """Flush and mark the store ``status`` (``"complete"`` or ``"interrupted"``)."""
+        if self.closed:
+            return
+        self.flush()
+        self._root.attrs.update(
+            attrs | {"status": status, "n_episodes": self.n_episodes, "n_samples": self.n_rows}
+        )
+        self.closed = True
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close("complete" if exc_type is None else "interrupted")
