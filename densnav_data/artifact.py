@@ -96,9 +96,7 @@ def write_artifact(
     return path
 
 
-def read_artifact(
-    path: str | os.PathLike, kind: str, *, max_schema_version: int = 1
-) -> Artifact:
+def read_artifact(path: str | os.PathLike, kind: str, *, max_schema_version: int = 1) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     Raises
@@ -121,7 +119,9 @@ def read_artifact(
         raise DensnavError(f"{path}: not a readable densnav artifact ({exc})") from exc
     expected = f"densnav.{kind}"
     if header.get("schema") != expected:
-        raise DensnavError(f"{path}: expected a {expected!r} artifact, found {header.get('schema')!r}")
+        raise DensnavError(
+            f"{path}: expected a {expected!r} artifact, found {header.get('schema')!r}"
+        )
     version = header.get("schema_version")
     if not isinstance(version, int) or version > max_schema_version:
         raise DensnavError(

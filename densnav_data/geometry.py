@@ -91,4 +91,6 @@ class Box:
     def check_dim(self, n: int, what: str) -> None:
         """Raise a :class:`DensnavError` naming ``what`` if ``n`` differs from the box dimension."""
         if n != self.n:
-            raise DensnavError(f"{what}: state dimension {n} does not match the box dimension {self.n}")
+            raise DensnavError(
+                f"{what}: state dimension {n} does not match the box dimension {self.n}"
+            )

@@ -96,13 +96,16 @@ class _PolynomialDictionary:
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "degree": self.degree, "box": self.box.to_dict()}
 
-    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """1-D values and derivatives, each (N, n, degree + 1)."""
+    def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """1-D factor values and x-derivatives, each (N, n, degree + 1).
+
+        ``psi_a(x) = prod_k V[:, k, a_k]``: the product structure fast moment engines exploit.
+        """
         raise NotImplementedError
 
     def eval(self, X: np.ndarray) -> np.ndarray:
         X = _as_samples(X, self.n_dims, self.spec)
-        V, _ = self._tables(X)
+        V, _ = self.univariate_tables(X)
         out = np.ones((X.shape[0], self.n_features))
         for k in range(self.n_dims):
             out *= V[:, k, self.indices[:, k]]
@@ -110,7 +113,7 @@ class _PolynomialDictionary:
 
     def grad(self, X: np.ndarray) -> np.ndarray:
         X = _as_samples(X, self.n_dims, self.spec)
-        V, dV = self._tables(X)
+        V, dV = self.univariate_tables(X)
         n = self.n_dims
         factors = [V[:, k, self.indices[:, k]] for k in range(n)]
         dfactors = [dV[:, k, self.indices[:, k]] for k in range(n)]
@@ -132,7 +135,7 @@ class LegendreDictionary(_PolynomialDictionary):
 
     kind = "legendre"
 
-    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lo, w = self.box.lo_array, self.box.widths
         S = 2.0 * (X - lo) / w - 1.0
         N, n = X.shape
@@ -156,7 +159,7 @@ class MonomialDictionary(_PolynomialDictionary):
 
     kind = "monomial"
 
-    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = self.degree
         powers = np.arange(d + 1)
         V = X[..., None] ** powers
@@ -206,7 +209,9 @@ class RBFDictionary:
     @classmethod
     def on_grid(cls, box: Box, per_dim: int, width: float, constant: bool = True) -> RBFDictionary:
         """Centres on a ``per_dim``^n grid spanning the box (faces included)."""
-        return cls(box, box.grid(per_dim), width, constant, label=f"rbf:grid={per_dim},width={width:g}")
+        return cls(
+            box, box.grid(per_dim), width, constant, label=f"rbf:grid={per_dim},width={width:g}"
+        )
 
     @property
     def n_features(self) -> int:
@@ -285,7 +290,11 @@ class OrthonormalDictionary:
         return f"ortho:{self.base.spec}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "ortho", "base": self.base.to_dict(), "quadrature_nodes": self.quadrature_nodes}
+        return {
+            "kind": "ortho",
+            "base": self.base.to_dict(),
+            "quadrature_nodes": self.quadrature_nodes,
+        }
 
     def eval(self, X: np.ndarray) -> np.ndarray:
         return self.base.eval(X) @ self.transform.T
@@ -330,7 +339,8 @@ def make_dictionary(spec: str | dict[str, Any], box: Box) -> Dictionary:
         unknown = set(kv) - {"grid", "width"}
         if unknown or "grid" not in kv or "width" not in kv:
             raise DensnavError(
-                f"dictionary spec {spec!r}: rbf takes grid=INT,width=FLOAT (e.g. rbf:grid=10,width=0.25)"
+                f"dictionary spec {spec!r}: rbf takes grid=INT,width=FLOAT "
+                "(e.g. rbf:grid=10,width=0.25)"
             )
         try:
             return RBFDictionary.on_grid(box, int(kv["grid"]), float(kv["width"]))
@@ -348,7 +358,9 @@ def dictionary_from_dict(d: dict[str, Any], box: Box | None = None) -> Dictionar
         kind = d["kind"]
         box = Box.from_dict(d["box"]) if "box" in d else box
         if kind == "ortho":
-            return OrthonormalDictionary(dictionary_from_dict(d["base"], box), d["quadrature_nodes"])
+            return OrthonormalDictionary(
+                dictionary_from_dict(d["base"], box), d["quadrature_nodes"]
+            )
         if box is None:
             raise DensnavError(f"dictionary {d!r}: no box given")
         if kind == "legendre":
@@ -356,8 +368,13 @@ def dictionary_from_dict(d: dict[str, Any], box: Box | None = None) -> Dictionar
         if kind == "monomial":
             return MonomialDictionary(box, d["degree"])
         if kind == "rbf":
-            return RBFDictionary(box, np.asarray(d["centers"]), np.asarray(d["widths"]),
-                                 d.get("constant", True), d.get("label"))
+            return RBFDictionary(
+                box,
+                np.asarray(d["centers"]),
+                np.asarray(d["widths"]),
+                d.get("constant", True),
+                d.get("label"),
+            )
     except KeyError as exc:
         raise DensnavError(f"dictionary description is missing field {exc}") from exc
     raise DensnavError(f"dictionary kind {kind!r} is unknown (legendre, monomial, rbf, ortho)")

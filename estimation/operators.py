@@ -98,7 +98,9 @@ def single_integrator(n: int = 2) -> VectorFieldOperators:
     return VectorFieldOperators(fields, n, n, name="analytic:single-integrator")
 
 
-def double_integrator(n_pos: int = 2, damping: float = 0.0, mass: float = 1.0) -> VectorFieldOperators:
+def double_integrator(
+    n_pos: int = 2, damping: float = 0.0, mass: float = 1.0
+) -> VectorFieldOperators:
     """``q'' = (u - damping q') / mass`` in the state x = (q, q'): 2 n_pos states, n_pos inputs."""
 
     def fields(X: np.ndarray) -> np.ndarray:

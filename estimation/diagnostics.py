@@ -1,0 +1,148 @@
+"""Diagnostics of estimated generators: held-out derivative error, multi-step prediction of
+observables, spectrum, and the error against analytic generators."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.linalg import expm
+
+from densnav_data.errors import DensnavError
+from estimation.dictionaries import Dictionary
+from estimation.operators import ANALYTIC_MODELS, GeneratorOperators
+from estimation.quadrature import box_quadrature, gram_matrix
+
+
+def quadrature_nodes(dictionary: Dictionary) -> int:
+    """Gauss nodes per axis that integrate products of two dictionary functions (exactly for
+    polynomials of degree d: d + 1; 40 for RBF / orthonormalised dictionaries)."""
+    degree = getattr(dictionary, "degree", None)
+    return int(degree) + 2 if degree is not None else 40
+
+
+def coordinate_coefficients(dictionary: Dictionary) -> np.ndarray:
+    """A (n, D) with ``x_k ~ A[k] @ Psi(x)`` (L2 projection on the box; exact for polynomials)."""
+    quad = box_quadrature(dictionary.box, quadrature_nodes(dictionary))
+    P = dictionary.eval(quad.points)
+    M = (P * quad.weights[:, None]).T @ P
+    b = P.T @ (quad.weights[:, None] * quad.points)  # (D, n)
+    return np.linalg.solve(M, b).T
+
+
+def dpsi_error(
+    generators: np.ndarray, dictionary: Dictionary, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray
+) -> float:
+    """Relative Frobenius error of the predicted ``d/dt Psi`` on (held-out) samples."""
+    P = dictionary.eval(X)
+    dpsi = np.einsum("ndk,nk->nd", dictionary.grad(X), Xdot)
+    W = np.hstack([np.ones((len(X), 1)), U])
+    pred = np.einsum("nj,nk,jik->ni", W, P, generators)
+    return float(np.linalg.norm(pred - dpsi) / max(np.linalg.norm(dpsi), 1e-300))
+
+
+def multistep_error(
+    generators: np.ndarray,
+    dictionary: Dictionary,
+    episodes: list[dict[str, np.ndarray]],
+    dt: float,
+    horizon: int = 10,
+) -> dict[str, float]:
+    """Multi-step prediction of the state coordinates on held-out episodes.
+
+    From Psi(x_0) of each episode, ``Psi_k = expm(dt L(u_k)) Psi_{k-1}`` with the logged (held)
+    inputs, and ``x_k ~ A Psi_k``. Returned: ``relative`` = ||x_pred - x||_F / ||x - x_0||_F over
+    the first ``horizon`` steps of every episode (0 perfect, 1 = no better than standing still),
+    and ``rmse`` (state units).
+    """
+    A = coordinate_coefficients(dictionary)
+    num = den = 0.0
+    count = 0
+    for ep in episodes:
+        x, u = np.asarray(ep["x"], dtype=float), np.asarray(ep["u"], dtype=float)
+        h = min(horizon, len(x) - 1)
+        if h < 1:
+            continue
+        psi = dictionary.eval(x[:1])[0]
+        for k in range(1, h + 1):
+            Lu = generators[0] + np.tensordot(u[k], generators[1:], axes=(0, 0))
+            psi = expm(dt * Lu) @ psi
+            num += float(np.sum((A @ psi - x[k]) ** 2))
+            den += float(np.sum((x[k] - x[0]) ** 2))
+            count += 1
+    if count == 0:
+        raise DensnavError("multi-step prediction: no held-out episode has 2 rows")
+    return {"relative": float(np.sqrt(num / max(den, 1e-300))), "rmse": float(np.sqrt(num / count)),
+            "horizon_steps": int(horizon), "n_predictions": count}
+
+
+def spectrum(generators: np.ndarray, k: int = 8) -> dict[str, Any]:
+    """Leading eigenvalues (largest real part first) of the drift generator L_0 and the
+    spectral radius of each input generator."""
+    ev = np.linalg.eigvals(generators[0])
+    ev = ev[np.argsort(-ev.real)][:k]
+    return {
+        "drift_leading": [[float(v.real), float(v.imag)] for v in ev],
+        "drift_max_real": float(ev.real.max()) if ev.size else 0.0,
+        "input_spectral_radius": [
+            float(np.abs(np.linalg.eigvals(L)).max()) for L in generators[1:]
+        ],
+    }
+
+
+def analytic_generators(operators: GeneratorOperators, dictionary: Dictionary) -> np.ndarray:
+    """Projected analytic generators ``W_j M^{-1}`` (m+1, D, D) on ``dictionary``."""
+    quad = box_quadrature(dictionary.box, quadrature_nodes(dictionary))
+    W = operators.weak_form(dictionary, quad)
+    M = gram_matrix(dictionary.eval, quad)
+    return np.linalg.solve(M.T, W.transpose(0, 2, 1)).transpose(0, 2, 1)
+
+
+def generator_error(
+    generators: np.ndarray, dictionary: Dictionary, analytic: str | GeneratorOperators
+) -> dict[str, Any]:
+    """Relative Frobenius error of each L_j against analytic generators.
+
+    ``per_operator[j] = ||L_j - L_j*||_F / ||L_j*||_F``; a true generator that is zero (the
+    single integrator's drift) is measured against the mean norm of the nonzero true ones.
+    ``max`` is the worst of them and ``overall`` the error of the stacked operator.
+    """
+    ops = ANALYTIC_MODELS[analytic]() if isinstance(analytic, str) else analytic
+    if ops.n_inputs + 1 != generators.shape[0]:
+        raise DensnavError(
+            f"generator error: {getattr(ops, 'name', 'analytic model')} has {ops.n_inputs} inputs, "
+            f"the estimate has {generators.shape[0] - 1}"
+        )
+    true = analytic_generators(ops, dictionary)
+    norms = np.linalg.norm(true, axis=(1, 2))
+    ref = float(norms[norms > 0].mean()) if np.any(norms > 0) else 1.0
+    per = [float(np.linalg.norm(generators[j] - true[j]) / (norms[j] if norms[j] > 0 else ref))
+           for j in range(true.shape[0])]
+    overall = float(np.linalg.norm(generators - true) / max(np.linalg.norm(true), 1e-300))
+    return {"reference": getattr(ops, "name", str(analytic)), "per_operator": per,
+            "max": max(per), "overall": overall}
+
+
+def servo_lag_bias(time_constant: float, timestep: float, dt: float) -> dict[str, float]:
+    """Predicted relative bias of single-integrator generators for a velocity servo.
+
+    A MuJoCo velocity servo ``m v' = kv (u - v)`` integrated implicitly (implicitfast) at the
+    physics timestep h contracts ``v - u`` by ``r = 1 / (1 + h / tau)`` per step, tau = m / kv.
+    Over a hold of S = dt / h steps starting from the previous velocity:
+
+    * qvel at the end of the hold: ``v = u + r^S (v_prev - u)``  ->  bias ``r^S``;
+    * backward difference (mean velocity; semi-implicit position update ``q += h v_new``):
+      ``u + delta (v_prev - u)`` with ``delta = r (1 - r^S) / (S (1 - r))`` (~ tau / dt).
+
+    With i.i.d. inputs, v_prev is uncorrelated with u_k, so the regression shrinks L_j by the
+    factor (1 - bias): the relative generator error is ~ bias (plus sampling noise).
+    """
+    steps = max(int(round(dt / timestep)), 1)
+    r = 1.0 / (1.0 + timestep / time_constant)
+    return {
+        "time_constant": float(time_constant),
+        "timestep": float(timestep),
+        "steps_per_hold": steps,
+        "xdot": float(r**steps),
+        "backward": float(r * (1.0 - r**steps) / (steps * (1.0 - r))),
+    }

@@ -1,0 +1,193 @@
+"""Discrete bilinear EDMD ``Psi(x_k) ~ K(u_k) Psi(x_{k-1})``, ``K(u) = K_0 + sum_j u_j K_j``,
+and the generators derived from it, for logs without derivative data.
+
+Row semantics (CONTRACT.md): row k is sampled at the end of hold period k and holds the input
+u_k applied during it, so the transition x_{k-1} -> x_k happened under u_k.
+
+From K to the generators. With the input held over dt, ``K(u) = expm(dt L(u))`` on a closed
+dictionary, ``L(u) = L_0 + sum_j u_j L_j``. The affine fit cannot represent the u^2 terms of the
+exponential; for an excitation independent of x they are projected on the constant block:
+
+    K_0 = I + dt L_0 + dt^2/2 (L_0^2 + sum_ij S_ij L_i L_j) + O(dt^3),   S = E[u u^T]
+    K_j = dt L_j + dt^2/2 (L_0 L_j + L_j L_0) + O(dt^3)
+
+``generator="first_order"`` takes ``(K_0 - I)/dt, K_j/dt``: its drift carries the O(dt) term
+``dt/2 sum S_ij L_i L_j`` even when the true drift is zero. That is a *spurious drift*, which
+DESIGN section 5 shows is the dangerous error (the program exploits it). The matrix logarithm
+of K_0 does not remove it either (log K_0 / dt = L_0 + dt/2 sum S_ij L_i L_j + O(dt^2)), and
+logm is ill-defined when a noisy K_0 has eigenvalues on the negative axis. The default
+``"second_order"`` inverts the expansion above by a fixed-point iteration (error O(dt^2)),
+using the empirical input moments kept in the statistics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
+from estimation.dictionaries import Dictionary, make_dictionary
+from estimation.edmd import check_samples, episode_ends_from_ids, solve_generators
+from estimation.statistics import StatisticsAccumulator, SufficientStatistics
+
+GENERATOR_METHODS = ("second_order", "first_order")
+
+
+def transition_pairs(
+    X: np.ndarray, U: np.ndarray, episode_ends: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_{k-1}, u_k, x_k) inside episodes; DensnavError if no episode has 2 rows."""
+    ends = np.asarray(episode_ends, dtype=np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    if ends.size == 0 or (ends - starts).max() < 2:
+        raise DensnavError("discrete EDMD: episodes too short (need >= 2 rows for one transition)")
+    valid = np.ones(X.shape[0], dtype=bool)
+    valid[starts] = False
+    k = np.flatnonzero(valid)
+    return X[k - 1], U[k], X[k]
+
+
+def generators_from_koopman(
+    K: np.ndarray, dt: float, input_moment: np.ndarray, method: str = "second_order",
+    iterations: int = 8,
+) -> np.ndarray:
+    """Generators (m+1, D, D) from the bilinear blocks K (m+1, D, D) (see module docstring)."""
+    if method not in GENERATOR_METHODS:
+        raise DensnavError(
+            f"discrete EDMD: generator must be one of {GENERATOR_METHODS}, got {method!r}"
+        )
+    m = K.shape[0] - 1
+    eye = np.eye(K.shape[1])
+    first = np.concatenate([((K[0] - eye) / dt)[None], K[1:] / dt])
+    if method == "first_order":
+        return first
+    L = first.copy()
+    for _ in range(iterations):
+        quad = L[0] @ L[0]
+        for i in range(m):
+            for j in range(m):
+                if input_moment[i, j] != 0.0:
+                    quad = quad + input_moment[i, j] * (L[1 + i] @ L[1 + j])
+        new = np.empty_like(L)
+        new[0] = first[0] - 0.5 * dt * quad
+        for j in range(1, m + 1):
+            new[j] = first[j] - 0.5 * dt * (L[0] @ L[j] + L[j] @ L[0])
+        L = new
+    return L
+
+
+class DiscreteEDMD:
+    """Bilinear discrete EDMD with control held over a period (scikit-learn shaped).
+
+    Parameters
+    ----------
+    dictionary
+        Dictionary or spec string (resolved on the dataset box or ``box``).
+    ridge
+        Ridge relative to G / N.
+    fit_drift
+        False forces L_0 = 0 in the derived generators (K_0 is always fitted).
+    generator
+        ``"second_order"`` (default) or ``"first_order"``; see the module docstring.
+    box, chunk_rows, progress
+        As in :class:`~estimation.edmd.GeneratorEDMD`.
+
+    Attributes
+    ----------
+    koopman_ : (m+1, D, D)  K_0, K_1..K_m with Psi(x_k) ~ K(u_k) Psi(x_{k-1})
+    generators_ : (m+1, D, D)
+    fields_ : (m+1, n, D) vector fields from the coordinate rows of the generators
+    statistics_, n_samples_, rank_, condition_number_, dt_, dictionary_
+    """
+
+    def __init__(
+        self,
+        dictionary: Dictionary | str = "legendre:8",
+        ridge: float = 0.0,
+        fit_drift: bool = True,
+        generator: str = "second_order",
+        box: Box | None = None,
+        chunk_rows: int = 65536,
+        cond_warn: float = 1e12,
+        progress: bool = False,
+    ) -> None:
+        self.dictionary = dictionary
+        self.ridge = ridge
+        self.fit_drift = fit_drift
+        self.generator = generator
+        self.box = box
+        self.chunk_rows = chunk_rows
+        self.cond_warn = cond_warn
+        self.progress = progress
+
+    def _resolve(self, box: Box | None) -> Dictionary:
+        if isinstance(self.dictionary, str):
+            box = box or self.box
+            if box is None:
+                raise DensnavError(f"dictionary {self.dictionary!r}: a box is needed to build it")
+            return make_dictionary(self.dictionary, box)
+        return self.dictionary
+
+    def fit(self, X, U, *, dt: float, episode_ends=None) -> DiscreteEDMD:
+        """Fit on arrays of rows; ``episode_ends`` (exclusive) default one episode."""
+        self._acc = None
+        return self.partial_fit(X, U, dt=dt, episode_ends=episode_ends)
+
+    def partial_fit(self, X, U, *, dt: float, episode_ends=None) -> DiscreteEDMD:
+        """Add the transitions of (X, U) and re-solve."""
+        if getattr(self, "_acc", None) is None:
+            self.dictionary_ = self._resolve(None)
+            self._acc = StatisticsAccumulator(self.dictionary_, np.asarray(U).shape[1], "direct")
+        X, U, _ = check_samples(self.dictionary_, X, U, None, "DiscreteEDMD")
+        ends = [X.shape[0]] if episode_ends is None else episode_ends
+        self.dt_ = float(dt)
+        self._acc.update_discrete(*transition_pairs(X, U, ends))
+        return self._solve()
+
+    def fit_dataset(self, dataset, episodes=None) -> DiscreteEDMD:
+        """Fit on a TrajectoryDataset chunk by chunk (x and u only)."""
+        from tqdm.auto import tqdm
+
+        self.dictionary_ = self._resolve(dataset.box)
+        self._acc = StatisticsAccumulator(self.dictionary_, dataset.n_inputs, "direct")
+        self.dt_ = float(dataset.dt)
+        keep = None
+        if episodes is not None:
+            episodes = np.asarray(episodes)
+            keep = episodes.copy() if episodes.dtype == bool else np.isin(
+                np.arange(dataset.n_episodes), episodes
+            )
+        bar = tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not self.progress)
+        for chunk in dataset.iter_chunks(rows=self.chunk_rows):
+            x, u, ids = chunk.x, chunk.u, np.asarray(chunk.episode_ids)
+            if keep is not None:
+                sel = keep[ids]
+                x, u, ids = x[sel], u[sel], ids[sel]
+            if len(x):
+                x, u, _ = check_samples(self.dictionary_, x, u, None, str(dataset.path))
+                self._acc.update_discrete(*transition_pairs(x, u, episode_ends_from_ids(ids)))
+            bar.update(len(chunk.x))
+        bar.close()
+        return self._solve()
+
+    def _solve(self, stats: SufficientStatistics | None = None) -> DiscreteEDMD:
+        stats = self._acc.statistics if stats is None else stats
+        K, _, info = solve_generators(
+            stats, self.ridge, True, self.cond_warn, who=f"discrete EDMD {self.dictionary_.spec}"
+        )
+        S = stats.sum_uu / max(stats.n_samples, 1)
+        L = generators_from_koopman(K, self.dt_, S, self.generator)
+        if not self.fit_drift:
+            L[0] = 0.0
+        from estimation.diagnostics import coordinate_coefficients
+
+        A = coordinate_coefficients(self.dictionary_)  # (n, D): x_k ~ A[k] @ Psi
+        self.koopman_ = K
+        self.generators_ = L
+        self.fields_ = np.einsum("kd,jde->jke", A, L)
+        self.statistics_ = stats
+        self.n_samples_ = stats.n_samples
+        self.rank_ = info["rank"]
+        self.condition_number_ = info["condition_number"]
+        self.derivatives_ = f"discrete:{self.generator}"
+        return self

@@ -1,0 +1,410 @@
+"""Generator EDMD with control: ``[L_0 L_1 ... L_m] = H G^+`` from chunked sufficient statistics.
+
+Convention (CONTRACT.md): ``L_j`` (D, D) with ``(grad psi_i . f_j)(x) ~ sum_k L_j[i, k] psi_k(x)``,
+i.e. in rows ``dPsi ~ Psi(X) @ L_j.T`` for the field f_j. ``generators_`` stacks (L_0, ..., L_m).
+Derivative data comes from the dataset's ``xdot`` (MuJoCo qvel) or from finite differences of x
+inside episodes (see :func:`finite_differences` for the ZOH-aware schemes).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError, check_finite
+from densnav_data.geometry import Box
+from estimation.dictionaries import Dictionary, make_dictionary
+from estimation.statistics import StatisticsAccumulator, SufficientStatistics
+
+
+class IllConditionedWarning(UserWarning):
+    """G (the regressor Gram matrix) is ill-conditioned; a ridge is suggested."""
+
+
+DERIVATIVES = ("xdot", "finite_difference", "auto")
+DIFFERENCES = ("auto", "backward", "forward", "central")
+
+
+def finite_differences(
+    X: np.ndarray, U: np.ndarray, episode_ends: np.ndarray, dt: float, scheme: str = "backward"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Derivative samples from positions inside episodes (never across an episode boundary).
+
+    Row semantics (CONTRACT.md): row k holds x(t_k) at the END of hold period k and the input
+    u_k held during it.
+
+    * ``"backward"``: ``(x_k - x_{k-1}) / dt`` is the mean velocity over period k, i.e. it
+      matches u_k exactly for any excitation; it is paired with the midpoint
+      ``(x_{k-1} + x_k) / 2`` (second-order in the state) and u_k.
+    * ``"central"``: ``(x_{k+1} - x_{k-1}) / (2 dt)`` averages periods k and k+1; by control
+      affinity it matches the mean input ``(u_k + u_{k+1}) / 2``, which is what it is paired with
+      (at x_k). Second order for smooth excitation.
+
+    Returns
+    -------
+    (X_s, U_s, Xdot_s)
+        Samples usable for the regression.
+
+    Raises
+    ------
+    DensnavError
+        If no episode is long enough (2 rows for backward/forward, 3 for central).
+    """
+    need = 3 if scheme == "central" else 2
+    if scheme not in ("backward", "forward", "central"):
+        raise DensnavError(
+            f"finite differences: scheme must be backward|forward|central, got {scheme!r}"
+        )
+    if not (np.isfinite(dt) and dt > 0):
+        raise DensnavError(f"finite differences: dt must be positive, got {dt!r}")
+    ends = np.asarray(episode_ends, dtype=np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    lengths = ends - starts
+    if lengths.size == 0 or lengths.max() < need:
+        longest = int(lengths.max()) if lengths.size else 0
+        raise DensnavError(
+            f"no xdot and episodes too short for {scheme} finite differences: longest episode has "
+            f"{longest} rows, need >= {need}"
+        )
+    valid = np.ones(X.shape[0], dtype=bool)
+    if scheme == "backward":
+        valid[starts] = False  # first row of every episode has no predecessor
+        k = np.flatnonzero(valid)
+        Xs = 0.5 * (X[k] + X[k - 1])
+        return Xs, U[k], (X[k] - X[k - 1]) / dt
+    if scheme == "forward":
+        valid[ends - 1] = False  # last row of every episode has no successor
+        k = np.flatnonzero(valid)
+        return 0.5 * (X[k] + X[k + 1]), U[k], (X[k + 1] - X[k]) / dt
+    valid[starts] = False
+    valid[ends - 1] = False
+    k = np.flatnonzero(valid)
+    return X[k], 0.5 * (U[k] + U[k + 1]), (X[k + 1] - X[k - 1]) / (2.0 * dt)
+
+
+def solve_generators(
+    stats: SufficientStatistics,
+    ridge: float = 0.0,
+    fit_drift: bool = True,
+    cond_warn: float = 1e12,
+    who: str = "EDMD",
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Solve ``L = H (G + ridge N I)^-1`` (and the field coefficients) from statistics.
+
+    The ridge is relative to the per-sample statistics G / N, so it does not depend on N.
+    Internally the system is Jacobi-scaled before the symmetric eigen-solve.
+
+    Returns
+    -------
+    generators (m+1, D, D), fields (m+1, n, D), info
+        ``fields[j, k] @ Psi(x) ~ f_j,k(x)`` (regression of xdot on z); info holds ``rank``,
+        ``condition_number`` (of G / N on the regressors used), ``n_regressors``.
+    """
+    D, n, m, N = stats.n_features, stats.n_dims, stats.n_inputs, stats.n_samples
+    P = D * (m + 1)
+    cols = np.arange(P) if fit_drift else np.arange(D, P)
+    p = cols.size
+    if N == 0:
+        raise DensnavError(f"{who}: no samples to fit")
+    A = stats.G[np.ix_(cols, cols)] / N
+    Bt = np.vstack([stats.H[:, cols], stats.Hx[:, cols]]).T / N  # (p, D + n)
+    diag = np.diag(A).copy()
+    scale = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 1.0)
+    As = A * scale[:, None] * scale[None, :]
+    lam, V = np.linalg.eigh(As)
+    lam_max = float(max(lam[-1], 0.0))
+    tol = lam_max * p * np.finfo(float).eps * 10
+    rank = int(np.sum(lam > tol))
+    raw = np.linalg.eigvalsh(A)
+    cond = float(raw[-1] / raw[0]) if raw[0] > 0 else float("inf")
+    if rank < p and ridge <= 0:
+        raise DensnavError(
+            f"{who}: too few informative samples: G has rank {rank} < {p} = D(m+1) regressors "
+            f"(D = {D}, m = {m}, N = {N} samples); need at least {p} samples with varied states "
+            "and inputs, or a ridge > 0"
+        )
+    if ridge < 0 or not np.isfinite(ridge):
+        raise DensnavError(f"{who}: ridge must be >= 0, got {ridge!r}")
+    if cond > cond_warn and ridge == 0:
+        suggestion = float(raw[-1]) / 1e10
+        warnings.warn(
+            f"{who}: G is ill-conditioned (condition number {cond:.3g}); consider ridge="
+            f"{suggestion:.1e} (largest eigenvalue of G/N over 1e10) or an orthonormal dictionary",
+            IllConditionedWarning,
+            stacklevel=3,
+        )
+    if ridge > 0:
+        lam, V = np.linalg.eigh(As + ridge * np.diag(scale**2))
+    Xs = V @ ((V.T @ (Bt * scale[:, None])) / lam[:, None])
+    sol = (Xs * scale[:, None]).T  # (D + n, p)
+    L = np.zeros((D, P))
+    F = np.zeros((n, P))
+    L[:, cols] = sol[:D]
+    F[:, cols] = sol[D:]
+    generators = L.reshape(D, m + 1, D).transpose(1, 0, 2).copy()
+    fields = F.reshape(n, m + 1, D).transpose(1, 0, 2).copy()
+    return generators, fields, {"rank": rank, "condition_number": cond, "n_regressors": p}
+
+
+def check_samples(
+    dictionary: Dictionary, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray | None, who: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Validate shapes and finiteness; return float arrays."""
+    X = np.asarray(X, dtype=float)
+    U = np.asarray(U, dtype=float)
+    if X.ndim != 2:
+        raise DensnavError(f"{who}: x must be (N, n), got shape {X.shape}")
+    if X.shape[1] != dictionary.n_dims:
+        raise DensnavError(
+            f"{who}: x has {X.shape[1]} columns but dictionary {dictionary.spec} is "
+            f"{dictionary.n_dims}-dimensional"
+        )
+    if U.ndim != 2 or U.shape[0] != X.shape[0]:
+        raise DensnavError(f"{who}: u must be (N, m) with N = {X.shape[0]}, got shape {U.shape}")
+    check_finite("x", X, who)
+    check_finite("u", U, who)
+    if Xdot is not None:
+        Xdot = np.asarray(Xdot, dtype=float)
+        if Xdot.shape != X.shape:
+            raise DensnavError(f"{who}: xdot must have the shape of x {X.shape}, got {Xdot.shape}")
+        check_finite("xdot", Xdot, who)
+    return X, U, Xdot
+
+
+def pick_difference(attrs: dict[str, Any] | None, difference: str = "auto") -> str:
+    """Finite-difference scheme from the dataset's sampling convention.
+
+    ``backward`` for end-of-hold logs (MuJoCo collection), ``forward`` for start-of-hold logs
+    (u_k applied from t_k on, the usual convention of imported logs), else ``central``.
+    """
+    if difference != "auto":
+        return difference
+    attrs = attrs or {}
+    if attrs.get("sampling") == "end_of_hold" or attrs.get("control_hold") == "zero_order":
+        return "backward"
+    if attrs.get("sampling") == "start_of_hold":
+        return "forward"
+    return "central"
+
+
+def episode_ends_from_ids(ids: np.ndarray) -> np.ndarray:
+    """Local episode ends (exclusive row indices) of a run of per-row episode ids."""
+    ids = np.asarray(ids)
+    if ids.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.append(np.flatnonzero(np.diff(ids) != 0) + 1, ids.size).astype(np.int64)
+
+
+class GeneratorEDMD:
+    """Generator EDMD with control (scikit-learn shaped).
+
+    Parameters
+    ----------
+    dictionary
+        A :class:`~estimation.dictionaries.Dictionary`, or a spec string (resolved on the box of
+        the dataset in :meth:`fit_dataset`, or on ``box``).
+    ridge
+        Ridge added to G / N (relative per-sample scale); 0 = plain least squares.
+    fit_drift
+        Fit L_0; False states the known structure "no drift" (L_0 = 0).
+    derivatives
+        ``"xdot"`` (use the given / logged derivatives), ``"finite_difference"`` (from x inside
+        episodes) or ``"auto"`` (xdot when present, else finite differences).
+    difference
+        Finite-difference scheme: ``"auto"`` (backward for ZOH end-of-hold logs, else central),
+        ``"backward"`` or ``"central"`` (see :func:`finite_differences`).
+    method
+        Accumulation engine (``"auto"``, ``"moments"``, ``"direct"``; see estimation.statistics).
+    chunk_rows
+        Rows per dataset chunk in :meth:`fit_dataset`.
+    cond_warn
+        Warn (:class:`IllConditionedWarning`) above this condition number of G.
+    box
+        Box for a spec-string dictionary when fitting arrays.
+    progress
+        tqdm progress bar in :meth:`fit_dataset`.
+
+    Attributes
+    ----------
+    generators_ : (m+1, D, D)
+    fields_ : (m+1, n, D) coefficients of the regressed vector fields, f_j,k ~ fields_[j, k] @ Psi
+    statistics_ : SufficientStatistics
+    n_samples_, rank_, condition_number_, dictionary_, derivatives_
+    """
+
+    def __init__(
+        self,
+        dictionary: Dictionary | str = "legendre:8",
+        ridge: float = 0.0,
+        fit_drift: bool = True,
+        derivatives: str = "xdot",
+        difference: str = "auto",
+        method: str = "auto",
+        chunk_rows: int = 65536,
+        cond_warn: float = 1e12,
+        box: Box | None = None,
+        progress: bool = False,
+    ) -> None:
+        self.dictionary = dictionary
+        self.ridge = ridge
+        self.fit_drift = fit_drift
+        self.derivatives = derivatives
+        self.difference = difference
+        self.method = method
+        self.chunk_rows = chunk_rows
+        self.cond_warn = cond_warn
+        self.box = box
+        self.progress = progress
+
+    # -- setup -------------------------------------------------------------------------------
+    def _resolve(self, box: Box | None) -> Dictionary:
+        if self.derivatives not in DERIVATIVES:
+            raise DensnavError(
+                f"derivatives must be one of {DERIVATIVES}, got {self.derivatives!r}"
+            )
+        if self.difference not in DIFFERENCES:
+            raise DensnavError(f"difference must be one of {DIFFERENCES}, got {self.difference!r}")
+        if isinstance(self.dictionary, str):
+            box = box or self.box
+            if box is None:
+                raise DensnavError(f"dictionary {self.dictionary!r}: a box is needed to build it")
+            return make_dictionary(self.dictionary, box)
+        return self.dictionary
+
+    def _start(self, dictionary: Dictionary, n_inputs: int) -> None:
+        self.dictionary_ = dictionary
+        self._acc = StatisticsAccumulator(dictionary, n_inputs, method=self.method)
+
+    def _samples(self, X, U, Xdot, episode_ends, dt, attrs=None):
+        X, U, Xdot = check_samples(self.dictionary_, X, U, Xdot, "GeneratorEDMD")
+        use_fd = self.derivatives == "finite_difference" or (
+            self.derivatives == "auto" and Xdot is None
+        )
+        if not use_fd:
+            if Xdot is None:
+                raise DensnavError(
+                    "GeneratorEDMD: derivatives='xdot' but no xdot given (use "
+                    "derivatives='finite_difference' with dt and episode_ends)"
+                )
+            self.derivatives_ = "xdot"
+            return X, U, Xdot
+        if dt is None:
+            raise DensnavError("GeneratorEDMD: finite differences need dt")
+        ends = np.asarray([X.shape[0]] if episode_ends is None else episode_ends, dtype=np.int64)
+        scheme = pick_difference(attrs, self.difference)
+        self.derivatives_ = scheme
+        return finite_differences(X, U, ends, float(dt), scheme)
+
+    # -- fitting -----------------------------------------------------------------------------
+    def fit(self, X, U, Xdot=None, *, episode_ends=None, dt=None, attrs=None) -> GeneratorEDMD:
+        """Fit on arrays (rows of samples); see :meth:`partial_fit`."""
+        self._acc = None
+        return self.partial_fit(X, U, Xdot, episode_ends=episode_ends, dt=dt, attrs=attrs)
+
+    def partial_fit(
+        self, X, U, Xdot=None, *, episode_ends=None, dt=None, attrs=None
+    ) -> GeneratorEDMD:
+        """Add samples to the statistics and re-solve.
+
+        Parameters
+        ----------
+        X, U, Xdot
+            (N, n), (N, m), (N, n) or None (finite differences; then ``dt`` and ``episode_ends``
+            (exclusive row ends, default one episode) describe the rows).
+        attrs
+            Dataset attributes used to pick the difference scheme.
+        """
+        if getattr(self, "_acc", None) is None:
+            U_arr = np.asarray(U)
+            self._start(self._resolve(None), U_arr.shape[1] if U_arr.ndim == 2 else 0)
+        Xs, Us, Xd = self._samples(X, U, Xdot, episode_ends, dt, attrs)
+        if Us.shape[1] != self._acc.n_inputs:
+            raise DensnavError(
+                f"GeneratorEDMD: u has {Us.shape[1]} columns, earlier data had {self._acc.n_inputs}"
+            )
+        self._acc.update(Xs, Us, Xd)
+        return self._solve()
+
+    def fit_dataset(self, dataset, episodes=None) -> GeneratorEDMD:
+        """Fit on a :class:`densnav_data.dataset.TrajectoryDataset`, chunk by chunk.
+
+        Parameters
+        ----------
+        dataset
+            An open dataset (``iter_chunks`` of whole episodes).
+        episodes
+            Optional episode indices (or boolean mask over episodes) to use (e.g. the training
+            split); default all.
+        """
+        from tqdm.auto import tqdm
+
+        dictionary = self._resolve(dataset.box)
+        self._start(dictionary, len(dataset.control_names))
+        keep = None
+        if episodes is not None:
+            episodes = np.asarray(episodes)
+            if episodes.dtype == bool:
+                keep = episodes.copy()
+            else:
+                keep = np.zeros(dataset.n_episodes, dtype=bool)
+                keep[episodes] = True
+        use_fd = self.derivatives == "finite_difference" or (
+            self.derivatives == "auto" and not dataset.has_xdot
+        )
+        if not use_fd and not dataset.has_xdot:
+            raise DensnavError(
+                f"{getattr(dataset, 'path', 'dataset')}: has no xdot; use derivatives="
+                "'finite_difference' (or 'auto')"
+            )
+        bar = tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not self.progress)
+        for chunk in dataset.iter_chunks(rows=self.chunk_rows):
+            rows = len(chunk.x)
+            x, u, xd, ids = chunk.x, chunk.u, chunk.xdot, np.asarray(chunk.episode_ids)
+            if keep is not None:
+                sel = keep[ids]
+                x, u, ids = x[sel], u[sel], ids[sel]
+                xd = None if xd is None else xd[sel]
+            if len(x):
+                Xs, Us, Xd = self._samples(
+                    x, u, None if use_fd else xd, episode_ends_from_ids(ids), dataset.dt,
+                    dataset.attrs,
+                )
+                self._acc.update(Xs, Us, Xd)
+            bar.update(rows)
+        bar.close()
+        return self._solve()
+
+    def fit_statistics(self, stats: SufficientStatistics, dictionary: Dictionary) -> GeneratorEDMD:
+        """Solve from precomputed (e.g. distributed) statistics."""
+        self.dictionary_ = dictionary
+        self._acc = None
+        self._solve(stats)
+        self.derivatives_ = getattr(self, "derivatives_", self.derivatives)
+        return self
+
+    def _solve(self, stats: SufficientStatistics | None = None) -> GeneratorEDMD:
+        stats = self._acc.statistics if stats is None else stats
+        L, F, info = solve_generators(
+            stats, self.ridge, self.fit_drift, self.cond_warn, who=f"EDMD {self.dictionary_.spec}"
+        )
+        self.statistics_ = stats
+        self.generators_ = L
+        self.fields_ = F
+        self.n_samples_ = stats.n_samples
+        self.rank_ = info["rank"]
+        self.condition_number_ = info["condition_number"]
+        self.n_regressors_ = info["n_regressors"]
+        return self
+
+    # -- use -----------------------------------------------------------------------------------
+    def predict_dpsi(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Predicted ``d/dt Psi(x)`` (N, D) for inputs U: ``Psi(X) @ L(u)^T`` row-wise."""
+        P = self.dictionary_.eval(X)
+        W = np.hstack([np.ones((len(X), 1)), np.asarray(U, dtype=float)])
+        return np.einsum("nj,nk,jik->ni", W, P, self.generators_)
+
+    def predict_fields(self, X: np.ndarray) -> np.ndarray:
+        """Regressed vector fields (N, m+1, n) at the rows of X."""
+        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary_.eval(X))

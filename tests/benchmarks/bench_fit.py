@@ -1,0 +1,190 @@
+"""Benchmark of the generator-EDMD fit (issue 3).
+
+Prints one table: for N = 1e5 and 1e6 in-memory samples (and 1e7 rows from a zarr store through
+dask, chunked), D = 45 (legendre:8) and 153 (legendre:16) in 2-D with m = 2 inputs, the wall time
+and peak memory (tracemalloc: numpy allocations made during the call; the input arrays
+themselves are excluded) of
+
+* ``bare``: evaluating the dictionary plus one GEMM ``Psi^T Psi`` over the same rows, in chunks
+  of 65536 rows (the baseline; same process, same run),
+* ``fit``: ``GeneratorEDMD(d).fit`` (moment engine, estimation.statistics),
+* ``fit-direct``: the same fit with the generic BLAS engine (N = 1e5 only),
+* ``pykoopman``: ``pykoopman 1.2.1`` EDMDc with Polynomial(degree=8) observables on the same data
+  (discrete pairs), run in the separate venv /tmp/pk when it exists (D = 45 only).
+
+Run: ``python tests/benchmarks/bench_fit.py [--quick] [--no-1e7] [--pykoopman PYTHON]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+PINNED = {v: "1" for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+os.environ.update(PINNED)  # before numpy is imported
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from densnav_data.geometry import Box  # noqa: E402
+from estimation.dictionaries import make_dictionary  # noqa: E402
+from estimation.edmd import GeneratorEDMD  # noqa: E402
+
+BOX = Box.cube(2)
+CHUNK = 65536
+
+PYKOOPMAN_SCRIPT = r"""
+import json, sys, time, tracemalloc
+import numpy as np
+import pykoopman as pk
+N, seed = int(sys.argv[1]), int(sys.argv[2])
+rng = np.random.default_rng(seed)
+X = rng.uniform(-1, 1, (N, 2)); U = rng.uniform(-1, 1, (N, 2)); Y = X + 0.05 * U
+tracemalloc.start()
+c = time.process_time()
+t = time.perf_counter()
+model = pk.Koopman(observables=pk.observables.Polynomial(degree=8), regressor=pk.regression.EDMDc())
+model.fit(X, y=Y, u=U)
+sec = time.perf_counter() - t
+cpu = time.process_time() - c
+peak = tracemalloc.get_traced_memory()[1]
+print(json.dumps({"seconds": sec, "peak": peak, "cpu": cpu}))
+"""
+
+
+def measure(fn):
+    """(wall seconds, peak bytes, CPU seconds of this process) of fn()."""
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    c = time.process_time()
+    t = time.perf_counter()
+    fn()
+    sec = time.perf_counter() - t
+    cpu = time.process_time() - c
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return sec, peak, cpu
+
+
+def data(N: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (N, 2))
+    U = rng.uniform(-1, 1, (N, 2))
+    return X, U, U.copy()  # x' = u: exact derivative data
+
+
+def bare(d, X):
+    S = np.zeros((d.n_features, d.n_features))
+    for s in range(0, X.shape[0], CHUNK):
+        P = d.eval(X[s:s + CHUNK])
+        S += P.T @ P
+    return S
+
+
+def bare_dask(d, x):
+    import dask
+
+    def block(xb):
+        P = d.eval(np.asarray(xb))
+        return P.T @ P
+
+    parts = [dask.delayed(block)(b) for b in x.to_delayed().ravel()]
+    return dask.compute(dask.delayed(sum)(parts), scheduler="threads")[0]
+
+
+def pykoopman_row(python: str, N: int):
+    try:
+        out = subprocess.run([python, "-c", PYKOOPMAN_SCRIPT, str(N), "0"], capture_output=True,
+                             text=True, timeout=900, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    except (OSError, subprocess.SubprocessError, ValueError, IndexError) as exc:
+        return {"error": f"{type(exc).__name__}: {str(exc)[:200]}"}
+
+
+def make_store(path: Path, N: int, episode_rows: int = 1000):
+    from densnav_data.dataset import DatasetWriter
+
+    rng = np.random.default_rng(1)
+    w = DatasetWriter(path, state_names=["x", "y"], control_names=["ux", "uy"], dt=0.05,
+                      attrs={"sampling": "end_of_hold"}, box=BOX, chunk_rows=CHUNK)
+    for _ in range(N // episode_rows):
+        x = rng.uniform(-1, 1, (episode_rows, 2))
+        u = rng.uniform(-1, 1, (episode_rows, 2))
+        w.append_episode(x, u, u)
+    w.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="N = 1e4, 1e5 and 1e6 from zarr")
+    ap.add_argument("--no-1e7", action="store_true", help="skip the zarr/dask row")
+    ap.add_argument("--pykoopman", default="/tmp/pk/bin/python",
+                    help="python of a venv with pykoopman ('' to skip)")
+    args = ap.parse_args()
+    sizes = [10_000, 100_000] if args.quick else [100_000, 1_000_000]
+    big = 1_000_000 if args.quick else 10_000_000
+    print(f"BLAS threads pinned: {PINNED}")
+    try:
+        import threadpoolctl
+
+        print("threadpoolctl:", threadpoolctl.threadpool_info())
+    except ImportError:
+        print("threadpoolctl: not installed (env vars only)")
+    rows = []
+    for spec in ("legendre:8", "legendre:16"):
+        d = make_dictionary(spec, BOX)
+        for N in sizes:
+            X, U, Xd = data(N)
+            tb, mb, cb = measure(lambda d=d, X=X: bare(d, X))
+            tf, mf, cf = measure(lambda d=d, X=X, U=U, Xd=Xd: GeneratorEDMD(d).fit(X, U, Xd))
+            rows.append((spec, d.n_features, N, "bare", tb, mb, cb, cb))
+            rows.append((spec, d.n_features, N, "fit", tf, mf, cf, cb))
+            if N == sizes[0]:
+                td, md, cd = measure(lambda d=d, X=X, U=U, Xd=Xd:
+                                     GeneratorEDMD(d, method="direct").fit(X, U, Xd))
+                rows.append((spec, d.n_features, N, "fit-direct", td, md, cd, cb))
+            if spec == "legendre:8" and args.pykoopman and Path(args.pykoopman).exists():
+                r = pykoopman_row(args.pykoopman, N)
+                if "error" in r:
+                    print(f"pykoopman N={N}: {r['error']}")
+                else:
+                    rows.append((spec, d.n_features, N, "pykoopman", r["seconds"], r["peak"],
+                                 r["cpu"], cb))
+            del X, U, Xd
+    if not args.no_1e7:
+        from densnav_data.dataset import TrajectoryDataset
+        from estimation.distributed import fit_dask
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "big.zarr"
+            t = time.perf_counter()
+            make_store(path, big)
+            print(f"wrote {big} rows to {path} in {time.perf_counter() - t:.1f} s")
+            ds = TrajectoryDataset.open(path, check_values=False)
+            x = ds.to_dask()["x"]
+            for spec in ("legendre:8", "legendre:16"):
+                d = make_dictionary(spec, BOX)
+                tb, mb, cb = measure(lambda d=d: bare_dask(d, x))
+                tf, mf, cf = measure(lambda d=d: fit_dask(GeneratorEDMD(d), ds))
+                rows.append((spec, d.n_features, big, "bare (zarr+dask)", tb, mb, cb, cb))
+                rows.append((spec, d.n_features, big, "fit (zarr+dask)", tf, mf, cf, cb))
+    print()
+    print("x bare = CPU seconds / CPU seconds of the bare baseline at the same size (robust to")
+    print("the load of a shared machine); wall seconds beside it. pykoopman runs in a subprocess.")
+    print(f"{'dictionary':<12} {'D':>4} {'N':>9} {'what':<18} {'wall s':>8} {'cpu s':>8} "
+          f"{'peak MB':>9} {'x bare':>7}")
+    for spec, D, N, what, sec, peak, cpu, base in rows:
+        print(f"{spec:<12} {D:>4} {N:>9.0e} {what:<18} {sec:>8.3f} {cpu:>8.3f} "
+              f"{peak / 2**20:>9.1f} {cpu / base:>7.2f}")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Synthetic exact data for the estimation tests (helper module, not collected)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from densnav_data.dataset import DatasetWriter
+from densnav_data.geometry import Box
+
+
+def uniform_samples(rng: np.random.Generator, N: int, box: Box | None = None, m: int = 2):
+    """x uniform in the box, u uniform in [-1, 1]^m."""
+    box = box or Box.cube(2)
+    return box.sample(rng, N), rng.uniform(-1.0, 1.0, (N, m))
+
+
+def zoh_single_integrator(rng, n_episodes: int, steps: int, dt: float, box: Box | None = None):
+    """Episodes of x' = u under zero-order hold, rows at the end of each hold (CONTRACT rows).
+
+    Returns X, U, XDOT, ends: row k of an episode holds x after hold k, the input u_k held during
+    it and xdot = u_k (exact).
+    """
+    box = box or Box.cube(2)
+    xs, us, ends, total = [], [], [], 0
+    for _ in range(n_episodes):
+        x0 = box.sample(rng, 1)[0] * 0.5
+        u = rng.uniform(-1.0, 1.0, (steps, 2))
+        xs.append(x0 + dt * np.cumsum(u, axis=0))
+        us.append(u)
+        total += steps
+        ends.append(total)
+    X, U = np.concatenate(xs), np.concatenate(us)
+    return X, U, U.copy(), np.asarray(ends, dtype=np.int64)
+
+
+def write_dataset(path: Path, X, U, Xdot, ends, dt: float, box: Box | None = None,
+                  robot: str | None = None, chunk_rows: int = 4096) -> Path:
+    """A TrajectoryDataset store with the given rows (xdot optional)."""
+    box = box or Box.cube(X.shape[1])
+    attrs = {"sampling": "end_of_hold", "control_hold": "zero_order"}
+    if robot:
+        attrs["robot"] = {"name": robot}
+    w = DatasetWriter(path, state_names=[f"x{k}" for k in range(X.shape[1])],
+                      control_names=[f"u{k}" for k in range(U.shape[1])], dt=dt,
+                      has_xdot=Xdot is not None, attrs=attrs, box=box, chunk_rows=chunk_rows)
+    start = 0
+    for e in ends:
+        w.append_episode(X[start:e], U[start:e], None if Xdot is None else Xdot[start:e])
+        start = int(e)
+    w.close()
+    return path

@@ -1,0 +1,238 @@
+"""Generator EDMD: exact synthetic systems, shipped MuJoCo data, statistics, bad input."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from est_synthetic import uniform_samples, zoh_single_integrator
+
+from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
+from estimation.diagnostics import (
+    analytic_generators,
+    coordinate_coefficients,
+    generator_error,
+    servo_lag_bias,
+)
+from estimation.dictionaries import make_dictionary
+from estimation.edmd import GeneratorEDMD, IllConditionedWarning, finite_differences
+from estimation.operators import VectorFieldOperators
+from estimation.statistics import accumulate
+
+BOX = Box.cube(2)
+SHIPPED = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"
+
+
+@pytest.mark.parametrize("spec", ["legendre:8", "monomial:8"])
+@pytest.mark.parametrize("method", ["moments", "direct"])
+def test_single_integrator_exact(spec, method):
+    rng = np.random.default_rng(0)
+    X, U = uniform_samples(rng, 4000)
+    d = make_dictionary(spec, BOX)
+    est = GeneratorEDMD(d, method=method).fit(X, U, U)
+    err = generator_error(est.generators_, d, "analytic:single-integrator")
+    assert est.generators_.shape == (3, 45, 45)
+    assert est.n_samples_ == 4000 and est.rank_ == 135
+    assert max(err["per_operator"]) <= 1e-8, err
+
+
+def _linear_drift(A):
+    def fields(X):
+        F = np.zeros((X.shape[0], 3, 2))
+        F[:, 0, :] = X @ A.T
+        F[:, 1:, :] = np.eye(2)
+        return F
+
+    return VectorFieldOperators(fields, 2, 2, name="linear-drift")
+
+
+@pytest.mark.parametrize("spec", ["legendre:8", "monomial:8"])
+def test_linear_drift_exact(spec):
+    """x' = A x + u maps polynomials of degree d into degree d: projection is exact."""
+    rng = np.random.default_rng(1)
+    A = np.array([[-0.5, 1.0], [-1.0, -0.3]])
+    X, U = uniform_samples(rng, 5000)
+    Xdot = X @ A.T + U
+    d = make_dictionary(spec, BOX)
+    est = GeneratorEDMD(d).fit(X, U, Xdot)
+    err = generator_error(est.generators_, d, _linear_drift(A))
+    assert max(err["per_operator"]) <= 1e-6, err
+    # the regressed vector fields are the coordinate rows a_k^T L_j
+    Acoef = coordinate_coefficients(d)
+    rows = np.einsum("kd,jde->jke", Acoef, est.generators_)
+    assert np.abs(rows - est.fields_).max() <= 1e-8 * np.abs(est.fields_).max()
+    F = est.predict_fields(X[:50])
+    assert np.abs(F[:, 0] - X[:50] @ A.T).max() <= 1e-8
+
+
+def test_moments_equal_direct_and_partial_fit_merges():
+    rng = np.random.default_rng(2)
+    X, U = uniform_samples(rng, 3000, Box((-1.0, 0.0), (0.5, 2.0)))
+    Xd = rng.normal(size=X.shape)
+    d = make_dictionary("legendre:6", Box((-1.0, 0.0), (0.5, 2.0)))
+    a = accumulate(d, X, U, Xd, "moments")
+    b = accumulate(d, X, U, Xd, "direct")
+    for k in ("G", "H", "Hx"):
+        ref = np.abs(getattr(b, k)).max()
+        assert np.abs(getattr(a, k) - getattr(b, k)).max() <= 1e-12 * ref
+    full = GeneratorEDMD(d).fit(X, U, Xd)
+    part = GeneratorEDMD(d)
+    for sl in (slice(0, 1000), slice(1000, 2200), slice(2200, None)):
+        part.partial_fit(X[sl], U[sl], Xd[sl])
+    assert part.n_samples_ == 3000
+    scale = np.abs(full.generators_).max()
+    assert np.abs(part.generators_ - full.generators_).max() <= 1e-10 * scale
+    merged = accumulate(d, X[:1000], U[:1000], Xd[:1000]).merge(
+        accumulate(d, X[1000:], U[1000:], Xd[1000:]))
+    assert np.abs(merged.G - a.G).max() <= 1e-12 * np.abs(a.G).max()
+
+
+def test_known_structure_no_drift():
+    rng = np.random.default_rng(3)
+    X, U = uniform_samples(rng, 2000)
+    d = make_dictionary("legendre:5", BOX)
+    est = GeneratorEDMD(d, fit_drift=False).fit(X, U, U)
+    assert np.all(est.generators_[0] == 0.0)
+    assert est.n_regressors_ == 2 * d.n_features
+    assert generator_error(est.generators_, d, "analytic:single-integrator")["max"] <= 1e-8
+
+
+@pytest.mark.parametrize("scheme", ["backward", "central"])
+def test_finite_differences_on_zoh_single_integrator(scheme):
+    """Backward differences are the mean velocity of the hold (= u_k); central ones average two
+    holds and are paired with the mean input, exact for x' = u by control affinity."""
+    rng = np.random.default_rng(4)
+    X, U, _, ends = zoh_single_integrator(rng, 40, 60, 0.02)
+    d = make_dictionary("legendre:6", BOX)
+    est = GeneratorEDMD(d, derivatives="finite_difference", difference=scheme)
+    est.fit(X, U, episode_ends=ends, dt=0.02)
+    assert est.derivatives_ == scheme
+    assert est.n_samples_ == 40 * (59 if scheme == "backward" else 58)
+    assert generator_error(est.generators_, d, "analytic:single-integrator")["max"] <= 1e-8
+
+
+def test_start_of_hold_logs_pick_forward_differences():
+    """Imported logs hold u_k from t_k on: x_{k+1} - x_k = dt u_k, so the automatic choice is the
+    forward difference, exact for x' = u; pairing them with backward differences would mix holds."""
+    rng = np.random.default_rng(5)
+    X, U, _, ends = zoh_single_integrator(rng, 30, 50, 0.02)
+    x_before = X - 0.02 * U  # start-of-hold rows: row k = (x at the start of hold k, u_k)
+    d = make_dictionary("legendre:6", BOX)
+    est = GeneratorEDMD(d, derivatives="finite_difference")
+    est.fit(x_before, U, episode_ends=ends, dt=0.02, attrs={"sampling": "start_of_hold"})
+    assert est.derivatives_ == "forward"
+    assert est.n_samples_ == 30 * 49
+    assert generator_error(est.generators_, d, "analytic:single-integrator")["max"] <= 1e-8
+
+
+def test_shipped_mujoco_dataset_within_actuator_lag_bound():
+    """Error vs the single integrator is set by the servo lag (see servo_lag_bias): with qvel
+    it is r^S (~1e-17 for tau = 1e-4 s, h = 5 ms, S = 10) above rounding; with backward
+    differences the mean velocity lags by delta = r (1 - r^S) / (S (1 - r)) ~ tau / dt."""
+    from densnav_data.dataset import TrajectoryDataset
+
+    ds = TrajectoryDataset.open(SHIPPED)
+    robot = ds.attrs["robot"]
+    bias = servo_lag_bias(robot["time_constant"], robot["timestep"], ds.dt)
+    d = make_dictionary("legendre:6", ds.box)
+    est = GeneratorEDMD(d).fit_dataset(ds)
+    err = generator_error(est.generators_, d, "analytic:single-integrator")
+    rounding = 100 * np.finfo(float).eps * est.condition_number_
+    assert err["max"] <= 2 * bias["xdot"] + rounding, (err, bias)
+    fd = GeneratorEDMD(d, derivatives="finite_difference").fit_dataset(ds)
+    assert fd.derivatives_ == "backward"  # the dataset is end-of-hold ZOH
+    err_fd = generator_error(fd.generators_, d, "analytic:single-integrator")
+    for e in err_fd["per_operator"][1:]:  # input generators shrink by ~(1 - delta)
+        assert 0.5 * bias["backward"] <= e <= 1.5 * bias["backward"], (err_fd, bias)
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_too_few_samples_reports_rank_and_need():
+    rng = np.random.default_rng(5)
+    X, U = uniform_samples(rng, 50)
+    with pytest.raises(DensnavError, match=r"rank 50 < 135.*at least 135 samples"):
+        GeneratorEDMD(make_dictionary("legendre:8", BOX)).fit(X, U, U)
+    est = GeneratorEDMD(make_dictionary("legendre:8", BOX), ridge=1e-6).fit(X, U, U)
+    assert np.isfinite(est.generators_).all()
+
+
+def test_nan_and_dimension_mismatch():
+    rng = np.random.default_rng(6)
+    X, U = uniform_samples(rng, 300)
+    X[17, 1] = np.nan
+    d = make_dictionary("legendre:3", BOX)
+    with pytest.raises(DensnavError, match="x holds NaN.*row 17"):
+        GeneratorEDMD(d).fit(X, U, U)
+    with pytest.raises(DensnavError, match="3 columns.*2-dimensional"):
+        GeneratorEDMD(d).fit(np.zeros((300, 3)), U, np.zeros((300, 3)))
+    with pytest.raises(DensnavError, match="xdot must have the shape"):
+        GeneratorEDMD(d).fit(np.zeros((300, 2)), U, np.zeros((300, 3)))
+
+
+def test_no_xdot_and_short_episodes():
+    d = make_dictionary("legendre:3", BOX)
+    X, U = uniform_samples(np.random.default_rng(7), 30)
+    with pytest.raises(DensnavError, match="no xdot given"):
+        GeneratorEDMD(d).fit(X, U)
+    with pytest.raises(DensnavError, match="episodes too short.*longest episode has 1 rows"):
+        GeneratorEDMD(d, derivatives="auto").fit(X, U, episode_ends=np.arange(1, 31), dt=0.1)
+    with pytest.raises(DensnavError, match="too short"):
+        finite_differences(X, U, np.arange(2, 31, 2), 0.1, "central")
+
+
+def test_ill_conditioned_warning_suggests_ridge():
+    rng = np.random.default_rng(8)
+    box = Box((0.0, 0.0), (0.2, 0.2))  # monomials of degree 6 on a tiny box: cond(G) huge
+    X, U = uniform_samples(rng, 4000, box)
+    with pytest.warns(IllConditionedWarning, match=r"condition number \d.*ridge="):
+        est = GeneratorEDMD(make_dictionary("monomial:6", box)).fit(X, U, U)
+    assert est.condition_number_ > 1e12
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IllConditionedWarning)
+        GeneratorEDMD(make_dictionary("legendre:6", box)).fit(X, U, U)
+
+
+def test_analytic_projection_of_single_integrator_is_derivative():
+    """L_j = d/dx_j on the dictionary: for monomials the entries are the exponents."""
+    d = make_dictionary("monomial:3", BOX)
+    L = analytic_generators(_linear_drift(np.zeros((2, 2))), d)
+    # d/dx (x^2 y) = 2 x y
+    i = [tuple(a) for a in d.indices].index((2, 1))
+    k = [tuple(a) for a in d.indices].index((1, 1))
+    assert abs(L[1, i, k] - 2.0) < 1e-12 and np.abs(L[0]).max() < 1e-12
+
+
+def test_diagnostics_exact_on_closed_dictionary():
+    """Polynomials are closed under d/dx: expm(dt L(u)) propagates Psi exactly, so the
+    multi-step state prediction of exact ZOH episodes is exact to rounding."""
+    from estimation.diagnostics import dpsi_error, multistep_error, spectrum
+
+    rng = np.random.default_rng(9)
+    X, U, Xd, ends = zoh_single_integrator(rng, 12, 30, 0.05)
+    d = make_dictionary("legendre:5", BOX)
+    est = GeneratorEDMD(d).fit(X, U, Xd)
+    starts = np.concatenate([[0], ends[:-1]])
+    eps = [{"x": X[a:b], "u": U[a:b]} for a, b in zip(starts, ends, strict=True)]
+    ms = multistep_error(est.generators_, d, eps, 0.05, horizon=10)
+    assert ms["n_predictions"] == 12 * 10 and ms["relative"] <= 1e-8
+    assert dpsi_error(est.generators_, d, X, U, Xd) <= 1e-10
+    assert spectrum(est.generators_)["drift_max_real"] <= 1e-8  # nilpotent: all eigenvalues 0
+
+
+def test_double_integrator_four_states():
+    """The force robot's structure x = (q, v), x' = (v, u): exact data, 4-D dictionary."""
+    from estimation.operators import double_integrator
+
+    rng = np.random.default_rng(10)
+    box = Box.cube(4)
+    X = box.sample(rng, 3000)
+    U = rng.uniform(-1, 1, (3000, 2))
+    Xdot = np.hstack([X[:, 2:], U])
+    d = make_dictionary("legendre:3", box)
+    est = GeneratorEDMD(d).fit(X, U, Xdot)
+    assert est._acc.method == "direct"  # moments do not pay off in 4-D
+    err = generator_error(est.generators_, d, double_integrator())
+    assert err["max"] <= 1e-8, err
