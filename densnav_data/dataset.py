@@ -176,12 +176,24 @@ class TrajectoryDataset:
                 raise DensnavError(f"{p}: mismatched lengths ({desc}; episode_ends[-1] {n})")
         ds = cls(p, group, attrs, ends)
         if check_values:
-            for chunk in ds.iter_chunks():
-                for name in ("x", "u", "xdot", "t"):
-                    val = getattr(chunk, name)
-                    if val is not None:
-                        check_finite(f"data/{name}", val, where=str(p))
+            ds._check_values()
         return ds
+
+    def _check_values(self) -> None:
+        """Raise naming the first non-finite row (global row index and its episode)."""
+        offset = 0
+        for chunk in self.iter_chunks():
+            for name in DATA_ARRAYS:
+                val = getattr(chunk, name)
+                if val is None or np.isfinite(val).all():
+                    continue
+                bad = ~np.isfinite(val.reshape(val.shape[0], -1)).all(axis=1)
+                local = int(np.flatnonzero(bad)[0])
+                raise DensnavError(
+                    f"{self.path}: data/{name} holds NaN or Inf (first at row {offset + local}) "
+                    f"in episode {int(chunk.episode_ids[local])}"
+                )
+            offset += len(chunk)
 
     # ------------------------------------------------------------------ metadata
     @property

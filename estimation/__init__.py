@@ -1,0 +1,46 @@
+"""Estimation: dictionaries, generator / discrete EDMD with control, PF duals, operator models.
+
+The main names are importable from the package; each is loaded on first use (PEP 562), so
+``import estimation`` stays cheap and submodules never import each other through it.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+_EXPORTS = {
+    "Dictionary": "estimation.dictionaries",
+    "make_dictionary": "estimation.dictionaries",
+    "dictionary_from_dict": "estimation.dictionaries",
+    "box_quadrature": "estimation.quadrature",
+    "gram_matrix": "estimation.quadrature",
+    "GeneratorOperators": "estimation.operators",
+    "VectorFieldOperators": "estimation.operators",
+    "ANALYTIC_MODELS": "estimation.operators",
+    "SufficientStatistics": "estimation.statistics",
+    "GeneratorEDMD": "estimation.edmd",
+    "IllConditionedWarning": "estimation.edmd",
+    "finite_differences": "estimation.edmd",
+    "DiscreteEDMD": "estimation.discrete",
+    "pf_generators": "estimation.duality",
+    "weak_form_matrices": "estimation.duality",
+    "generator_error": "estimation.diagnostics",
+    "fit_dask": "estimation.distributed",
+    "OperatorModel": "estimation.model",
+    "load_operators": "estimation.model",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'estimation' has no attribute {name!r}")
+    value = getattr(import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

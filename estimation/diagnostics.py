@@ -12,6 +12,7 @@ from densnav_data.errors import DensnavError
 from estimation.dictionaries import Dictionary
 from estimation.operators import ANALYTIC_MODELS, GeneratorOperators
 from estimation.quadrature import box_quadrature, gram_matrix
+from estimation.statistics import input_weights
 
 
 def quadrature_nodes(dictionary: Dictionary) -> int:
@@ -30,14 +31,32 @@ def coordinate_coefficients(dictionary: Dictionary) -> np.ndarray:
     return np.linalg.solve(M, b).T
 
 
+def predict_dpsi(
+    generators: np.ndarray, dictionary: Dictionary, X: np.ndarray, U: np.ndarray
+) -> np.ndarray:
+    """Predicted ``d/dt Psi(x)`` (N, D): row k is ``L(u_k) Psi(x_k)``, ``L(u) = L_0 + sum u_j L_j``.
+
+    Parameters
+    ----------
+    generators
+        (m+1, D, D) L_0..L_m (contract convention).
+    dictionary
+        The dictionary Psi they act on.
+    X, U
+        (N, n) states and (N, m) inputs.
+    """
+    P = dictionary.eval(X)
+    W = input_weights(np.asarray(U, dtype=float))
+    return np.einsum("nj,nk,jik->ni", W, P, generators)
+
+
 def dpsi_error(
     generators: np.ndarray, dictionary: Dictionary, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray
 ) -> float:
-    """Relative Frobenius error of the predicted ``d/dt Psi`` on (held-out) samples."""
-    P = dictionary.eval(X)
+    """Relative Frobenius error ``||pred - dPsi||_F / ||dPsi||_F`` of the predicted ``d/dt Psi``
+    on (held-out) samples, with ``dPsi = grad Psi(x) xdot``."""
     dpsi = np.einsum("ndk,nk->nd", dictionary.grad(X), Xdot)
-    W = np.hstack([np.ones((len(X), 1)), U])
-    pred = np.einsum("nj,nk,jik->ni", W, P, generators)
+    pred = predict_dpsi(generators, dictionary, X, U)
     return float(np.linalg.norm(pred - dpsi) / max(np.linalg.norm(dpsi), 1e-300))
 
 
@@ -55,23 +74,28 @@ def multistep_error(
     the first ``horizon`` steps of every episode (0 perfect, 1 = no better than standing still),
     and ``rmse`` (state units).
     """
+    if horizon < 1:
+        raise DensnavError(f"multi-step prediction: horizon must be >= 1 step, got {horizon}")
     A = coordinate_coefficients(dictionary)
-    num = den = 0.0
-    count = 0
-    for ep in episodes:
-        x, u = np.asarray(ep["x"], dtype=float), np.asarray(ep["u"], dtype=float)
-        h = min(horizon, len(x) - 1)
-        if h < 1:
-            continue
-        psi = dictionary.eval(x[:1])[0]
-        for k in range(1, h + 1):
-            Lu = generators[0] + np.tensordot(u[k], generators[1:], axes=(0, 0))
-            psi = expm(dt * Lu) @ psi
-            num += float(np.sum((A @ psi - x[k]) ** 2))
-            den += float(np.sum((x[k] - x[0]) ** 2))
-            count += 1
-    if count == 0:
+    runs = [(np.asarray(ep["x"], dtype=float), np.asarray(ep["u"], dtype=float))
+            for ep in episodes if len(ep["x"]) >= 2]
+    if not runs:
         raise DensnavError("multi-step prediction: no held-out episode has 2 rows")
+    steps = np.array([min(horizon, len(x) - 1) for x, _ in runs])
+    H, n, m = int(steps.max()), runs[0][0].shape[1], generators.shape[0] - 1
+    Xp = np.zeros((len(runs), H + 1, n))  # episodes padded to the longest horizon
+    Up = np.zeros((len(runs), H + 1, m))
+    for e, (x, u) in enumerate(runs):
+        Xp[e, : steps[e] + 1], Up[e, : steps[e] + 1] = x[: steps[e] + 1], u[: steps[e] + 1]
+    psi = dictionary.eval(Xp[:, 0])  # (E, D), all episodes advanced together
+    num = den = 0.0
+    for k in range(1, H + 1):
+        live = np.flatnonzero(steps >= k)
+        Lu = generators[0] + np.einsum("ej,jab->eab", Up[live, k], generators[1:])
+        psi[live] = np.einsum("eab,eb->ea", expm(dt * Lu), psi[live])
+        num += float(np.sum((psi[live] @ A.T - Xp[live, k]) ** 2))
+        den += float(np.sum((Xp[live, k] - Xp[live, 0]) ** 2))
+    count = int(steps.sum())
     return {"relative": float(np.sqrt(num / max(den, 1e-300))), "rmse": float(np.sqrt(num / count)),
             "horizon_steps": int(horizon), "n_predictions": count}
 

@@ -22,13 +22,28 @@ using the empirical input moments kept in the statistics.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
-from estimation.dictionaries import Dictionary, make_dictionary
-from estimation.edmd import check_samples, episode_ends_from_ids, solve_generators
+from estimation.diagnostics import coordinate_coefficients
+from estimation.dictionaries import Dictionary
+from estimation.edmd import (
+    check_samples,
+    dataset_chunks,
+    episode_ends_from_ids,
+    episode_mask,
+    resolve_dictionary,
+    solve_generators,
+)
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
+
+if TYPE_CHECKING:
+    from densnav_data.dataset import TrajectoryDataset
+
+__all__ = ["GENERATOR_METHODS", "DiscreteEDMD", "generators_from_koopman", "transition_pairs"]
 
 GENERATOR_METHODS = ("second_order", "first_order")
 
@@ -51,27 +66,36 @@ def generators_from_koopman(
     K: np.ndarray, dt: float, input_moment: np.ndarray, method: str = "second_order",
     iterations: int = 8,
 ) -> np.ndarray:
-    """Generators (m+1, D, D) from the bilinear blocks K (m+1, D, D) (see module docstring)."""
+    """Generators (m+1, D, D) from the bilinear blocks K (m+1, D, D) (see module docstring).
+
+    Parameters
+    ----------
+    K
+        K_0, K_1..K_m of ``Psi(x_k) ~ K(u_k) Psi(x_{k-1})``.
+    dt
+        Hold period (s).
+    input_moment
+        (m, m) empirical ``E[u u^T]`` of the inputs.
+    method
+        ``"second_order"`` (fixed-point inversion of the O(dt^2) expansion) or ``"first_order"``.
+    iterations
+        Fixed-point iterations (each contracts the error by ~ dt ||L||).
+    """
     if method not in GENERATOR_METHODS:
         raise DensnavError(
             f"discrete EDMD: generator must be one of {GENERATOR_METHODS}, got {method!r}"
         )
-    m = K.shape[0] - 1
     eye = np.eye(K.shape[1])
     first = np.concatenate([((K[0] - eye) / dt)[None], K[1:] / dt])
     if method == "first_order":
         return first
+    S = np.asarray(input_moment, dtype=float)
     L = first.copy()
     for _ in range(iterations):
-        quad = L[0] @ L[0]
-        for i in range(m):
-            for j in range(m):
-                if input_moment[i, j] != 0.0:
-                    quad = quad + input_moment[i, j] * (L[1 + i] @ L[1 + j])
+        quad = L[0] @ L[0] + np.einsum("ij,iab,jbc->ac", S, L[1:], L[1:])
         new = np.empty_like(L)
         new[0] = first[0] - 0.5 * dt * quad
-        for j in range(1, m + 1):
-            new[j] = first[j] - 0.5 * dt * (L[0] @ L[j] + L[j] @ L[0])
+        new[1:] = first[1:] - 0.5 * dt * (L[0] @ L[1:] + L[1:] @ L[0])
         L = new
     return L
 
@@ -120,54 +144,55 @@ class DiscreteEDMD:
         self.cond_warn = cond_warn
         self.progress = progress
 
-    def _resolve(self, box: Box | None) -> Dictionary:
-        if isinstance(self.dictionary, str):
-            box = box or self.box
-            if box is None:
-                raise DensnavError(f"dictionary {self.dictionary!r}: a box is needed to build it")
-            return make_dictionary(self.dictionary, box)
-        return self.dictionary
+    def resolve_dictionary(self, box: Box | None = None) -> Dictionary:
+        """The dictionary (a spec string is built on ``box``, else on the ``box`` setting)."""
+        return resolve_dictionary(self.dictionary, box, self.box)
 
-    def fit(self, X, U, *, dt: float, episode_ends=None) -> DiscreteEDMD:
-        """Fit on arrays of rows; ``episode_ends`` (exclusive) default one episode."""
+    def fit(
+        self, X: np.ndarray, U: np.ndarray, *, dt: float, episode_ends: np.ndarray | None = None
+    ) -> DiscreteEDMD:
+        """Fit on arrays of rows; ``episode_ends`` (exclusive) default one episode.
+
+        Returns
+        -------
+        DiscreteEDMD
+            self.
+        """
         self._acc = None
         return self.partial_fit(X, U, dt=dt, episode_ends=episode_ends)
 
-    def partial_fit(self, X, U, *, dt: float, episode_ends=None) -> DiscreteEDMD:
-        """Add the transitions of (X, U) and re-solve."""
-        if getattr(self, "_acc", None) is None:
-            self.dictionary_ = self._resolve(None)
-            self._acc = StatisticsAccumulator(self.dictionary_, np.asarray(U).shape[1], "direct")
+    def partial_fit(
+        self, X: np.ndarray, U: np.ndarray, *, dt: float, episode_ends: np.ndarray | None = None
+    ) -> DiscreteEDMD:
+        """Add the transitions of (X, U) and re-solve (returns self)."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise DensnavError(f"DiscreteEDMD: dt must be a finite number > 0, got {dt!r}")
+        first = getattr(self, "_acc", None) is None
+        if first:
+            self.dictionary_ = self.resolve_dictionary()
         X, U, _ = check_samples(self.dictionary_, X, U, None, "DiscreteEDMD")
+        if first:
+            self._acc = StatisticsAccumulator(self.dictionary_, U.shape[1], "direct")
+        if U.shape[1] != self._acc.n_inputs:
+            raise DensnavError(
+                f"DiscreteEDMD: u has {U.shape[1]} columns, earlier data had {self._acc.n_inputs}"
+            )
         ends = [X.shape[0]] if episode_ends is None else episode_ends
         self.dt_ = float(dt)
         self._acc.update_discrete(*transition_pairs(X, U, ends))
         return self._solve()
 
-    def fit_dataset(self, dataset, episodes=None) -> DiscreteEDMD:
-        """Fit on a TrajectoryDataset chunk by chunk (x and u only)."""
-        from tqdm.auto import tqdm
-
-        self.dictionary_ = self._resolve(dataset.box)
+    def fit_dataset(
+        self, dataset: TrajectoryDataset, episodes: np.ndarray | None = None
+    ) -> DiscreteEDMD:
+        """Fit on a TrajectoryDataset chunk by chunk (x and u only; returns self)."""
+        self.dictionary_ = self.resolve_dictionary(dataset.box)
         self._acc = StatisticsAccumulator(self.dictionary_, dataset.n_inputs, "direct")
         self.dt_ = float(dataset.dt)
-        keep = None
-        if episodes is not None:
-            episodes = np.asarray(episodes)
-            keep = episodes.copy() if episodes.dtype == bool else np.isin(
-                np.arange(dataset.n_episodes), episodes
-            )
-        bar = tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not self.progress)
-        for chunk in dataset.iter_chunks(rows=self.chunk_rows):
-            x, u, ids = chunk.x, chunk.u, np.asarray(chunk.episode_ids)
-            if keep is not None:
-                sel = keep[ids]
-                x, u, ids = x[sel], u[sel], ids[sel]
-            if len(x):
-                x, u, _ = check_samples(self.dictionary_, x, u, None, str(dataset.path))
-                self._acc.update_discrete(*transition_pairs(x, u, episode_ends_from_ids(ids)))
-            bar.update(len(chunk.x))
-        bar.close()
+        keep = episode_mask(episodes, dataset.n_episodes)
+        for x, u, _, ids in dataset_chunks(dataset, self.chunk_rows, keep, self.progress):
+            x, u, _ = check_samples(self.dictionary_, x, u, None, str(dataset.path))
+            self._acc.update_discrete(*transition_pairs(x, u, episode_ends_from_ids(ids)))
         return self._solve()
 
     def _solve(self, stats: SufficientStatistics | None = None) -> DiscreteEDMD:
@@ -179,8 +204,6 @@ class DiscreteEDMD:
         L = generators_from_koopman(K, self.dt_, S, self.generator)
         if not self.fit_drift:
             L[0] = 0.0
-        from estimation.diagnostics import coordinate_coefficients
-
         A = coordinate_coefficients(self.dictionary_)  # (n, D): x_k ~ A[k] @ Psi
         self.koopman_ = K
         self.generators_ = L

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,10 +24,18 @@ from estimation.edmd import (
     GeneratorEDMD,
     check_samples,
     episode_ends_from_ids,
+    episode_mask,
     finite_differences,
     pick_difference,
+    select_episodes,
+    uses_finite_differences,
 )
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
+
+if TYPE_CHECKING:
+    from densnav_data.dataset import TrajectoryDataset
+
+__all__ = ["block_statistics", "dask_statistics", "fit_dask", "pin_blas_threads"]
 
 _BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -67,11 +75,7 @@ def block_statistics(
     with _one_blas_thread():
         d = dictionary_from_dict(dictionary)
         acc = StatisticsAccumulator(d, n_inputs, method=method)
-        x, u, ids = np.asarray(x), np.asarray(u), np.asarray(ids)
-        if keep is not None:
-            sel = keep[ids]
-            x, u, ids = x[sel], u[sel], ids[sel]
-            xdot = None if xdot is None else np.asarray(xdot)[sel]
+        ids, x, u, xdot = select_episodes(keep, ids, np.asarray(x), np.asarray(u), xdot)
         if len(x):
             x, u, xdot = check_samples(d, x, u, xdot, "dask block")
             if scheme is not None:
@@ -158,12 +162,17 @@ def dask_statistics(
             from distributed import as_completed
 
             futures = client.compute(parts)
-            total = None
+            position = {id(f): i for i, f in enumerate(futures)}
+            done: dict[int, SufficientStatistics] = {}
+            total, following = None, 0
             for fut in as_completed(futures):
-                st = fut.result()
-                total = st if total is None else total.merge(st)
-                bar.update(1)
+                done[position[id(fut)]] = fut.result()
                 fut.release()
+                bar.update(1)
+                while following in done:  # merge in block order: same data -> same bits
+                    st = done.pop(following)
+                    total = st if total is None else total.merge(st)
+                    following += 1
             return total
         while len(parts) > 1:
             parts = [dask.delayed(_sum)(*parts[i:i + split_every])
@@ -192,7 +201,7 @@ def _client(scheduler: Any) -> tuple[Any, bool]:
 
 def fit_dask(
     estimator: GeneratorEDMD,
-    dataset,
+    dataset: TrajectoryDataset,
     *,
     episodes: np.ndarray | None = None,
     scheduler: Any = None,
@@ -200,15 +209,10 @@ def fit_dask(
 ) -> GeneratorEDMD:
     """Fit ``estimator`` on a ``TrajectoryDataset`` through its dask arrays (see
     :func:`dask_statistics`); equals ``estimator.fit_dataset(dataset)`` to rounding."""
-    dictionary = estimator._resolve(dataset.box)
-    use_fd = estimator.derivatives == "finite_difference" or (
-        estimator.derivatives == "auto" and not dataset.has_xdot
-    )
+    dictionary = estimator.resolve_dictionary(dataset.box)
+    use_fd = uses_finite_differences(estimator.derivatives, dataset.has_xdot)
     scheme = pick_difference(dataset.attrs, estimator.difference)
-    if episodes is not None and np.asarray(episodes).dtype != bool:
-        mask = np.zeros(dataset.n_episodes, dtype=bool)
-        mask[np.asarray(episodes)] = True
-        episodes = mask
+    episodes = episode_mask(episodes, dataset.n_episodes)
     stats = dask_statistics(
         dataset.to_dask(rows=rows), dictionary,
         derivatives="finite_difference" if use_fd else "xdot", scheme=scheme, dt=dataset.dt,

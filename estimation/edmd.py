@@ -9,14 +9,36 @@ inside episodes (see :func:`finite_differences` for the ZOH-aware schemes).
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
+from estimation.diagnostics import predict_dpsi
 from estimation.dictionaries import Dictionary, make_dictionary
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
+
+if TYPE_CHECKING:
+    from densnav_data.dataset import TrajectoryDataset
+
+__all__ = [
+    "DERIVATIVES",
+    "DIFFERENCES",
+    "GeneratorEDMD",
+    "IllConditionedWarning",
+    "check_samples",
+    "dataset_chunks",
+    "episode_ends_from_ids",
+    "episode_mask",
+    "finite_differences",
+    "pick_difference",
+    "resolve_dictionary",
+    "select_episodes",
+    "solve_generators",
+    "uses_finite_differences",
+]
 
 
 class IllConditionedWarning(UserWarning):
@@ -108,6 +130,8 @@ def solve_generators(
     p = cols.size
     if N == 0:
         raise DensnavError(f"{who}: no samples to fit")
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise DensnavError(f"{who}: ridge must be a finite number >= 0, got {ridge!r}")
     A = stats.G[np.ix_(cols, cols)] / N
     Bt = np.vstack([stats.H[:, cols], stats.Hx[:, cols]]).T / N  # (p, D + n)
     diag = np.diag(A).copy()
@@ -125,8 +149,6 @@ def solve_generators(
             f"(D = {D}, m = {m}, N = {N} samples); need at least {p} samples with varied states "
             "and inputs, or a ridge > 0"
         )
-    if ridge < 0 or not np.isfinite(ridge):
-        raise DensnavError(f"{who}: ridge must be >= 0, got {ridge!r}")
     if cond > cond_warn and ridge == 0:
         suggestion = float(raw[-1]) / 1e10
         warnings.warn(
@@ -197,6 +219,92 @@ def episode_ends_from_ids(ids: np.ndarray) -> np.ndarray:
     return np.append(np.flatnonzero(np.diff(ids) != 0) + 1, ids.size).astype(np.int64)
 
 
+def resolve_dictionary(
+    dictionary: Dictionary | str, box: Box | None, fallback_box: Box | None = None
+) -> Dictionary:
+    """The dictionary object of an estimator setting.
+
+    Parameters
+    ----------
+    dictionary
+        A :class:`~estimation.dictionaries.Dictionary` (returned as is) or a spec string.
+    box, fallback_box
+        Box a spec string is built on (``box`` first, e.g. the dataset's; else ``fallback_box``,
+        the estimator's own ``box`` setting).
+
+    Raises
+    ------
+    DensnavError
+        A spec string without any box, or a spec that does not parse.
+    """
+    if not isinstance(dictionary, str):
+        return dictionary
+    box = box if box is not None else fallback_box
+    if box is None:
+        raise DensnavError(f"dictionary {dictionary!r}: a box is needed to build it")
+    return make_dictionary(dictionary, box)
+
+
+def episode_mask(episodes: np.ndarray | None, n_episodes: int) -> np.ndarray | None:
+    """Boolean mask (E,) over episodes from indices or a mask; None (all episodes) stays None.
+
+    Raises
+    ------
+    DensnavError
+        A mask of the wrong length or an index outside ``0 .. n_episodes - 1``.
+    """
+    if episodes is None:
+        return None
+    episodes = np.asarray(episodes)
+    if episodes.dtype == bool:
+        if episodes.shape != (n_episodes,):
+            raise DensnavError(
+                f"episodes: boolean mask has shape {episodes.shape}, the dataset has "
+                f"{n_episodes} episodes"
+            )
+        return episodes.copy()
+    idx = episodes.astype(np.int64).ravel()
+    if idx.size and (idx.min() < 0 or idx.max() >= n_episodes):
+        raise DensnavError(
+            f"episodes: index {int(idx.min() if idx.min() < 0 else idx.max())} out of range for "
+            f"{n_episodes} episodes"
+        )
+    mask = np.zeros(n_episodes, dtype=bool)
+    mask[idx] = True
+    return mask
+
+
+def select_episodes(
+    keep: np.ndarray | None, ids: np.ndarray, *arrays: np.ndarray | None
+) -> tuple[np.ndarray | None, ...]:
+    """``(ids, *arrays)`` restricted to the rows whose episode is kept (``keep`` None: all)."""
+    ids = np.asarray(ids)
+    if keep is None:
+        return (ids, *arrays)
+    sel = keep[ids]
+    return (ids[sel], *(None if a is None else np.asarray(a)[sel] for a in arrays))
+
+
+def dataset_chunks(
+    dataset: TrajectoryDataset, rows: int, keep: np.ndarray | None = None, progress: bool = False
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]]:
+    """Non-empty ``(x, u, xdot | None, episode_ids)`` blocks of whole kept episodes, with a tqdm
+    bar over the dataset's rows (shared by the estimators' ``fit_dataset``)."""
+    from tqdm.auto import tqdm
+
+    with tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not progress) as bar:
+        for chunk in dataset.iter_chunks(rows=rows):
+            ids, x, u, xd = select_episodes(keep, chunk.episode_ids, chunk.x, chunk.u, chunk.xdot)
+            if len(ids):
+                yield x, u, xd, ids
+            bar.update(len(chunk.x))
+
+
+def uses_finite_differences(derivatives: str, has_xdot: bool) -> bool:
+    """Whether the ``derivatives`` setting (``xdot|finite_difference|auto``) differentiates x."""
+    return derivatives == "finite_difference" or (derivatives == "auto" and not has_xdot)
+
+
 class GeneratorEDMD:
     """Generator EDMD with control (scikit-learn shaped).
 
@@ -231,7 +339,9 @@ class GeneratorEDMD:
     generators_ : (m+1, D, D)
     fields_ : (m+1, n, D) coefficients of the regressed vector fields, f_j,k ~ fields_[j, k] @ Psi
     statistics_ : SufficientStatistics
-    n_samples_, rank_, condition_number_, dictionary_, derivatives_
+    n_samples_, rank_, condition_number_, n_regressors_, dictionary_, derivatives_
+    method_ : str
+        Accumulation engine actually used (``"moments"`` or ``"direct"``).
     """
 
     def __init__(
@@ -259,30 +369,33 @@ class GeneratorEDMD:
         self.progress = progress
 
     # -- setup -------------------------------------------------------------------------------
-    def _resolve(self, box: Box | None) -> Dictionary:
+    def resolve_dictionary(self, box: Box | None = None) -> Dictionary:
+        """Validate the settings and return the dictionary (a spec string is built on ``box``,
+        else on the ``box`` setting)."""
         if self.derivatives not in DERIVATIVES:
             raise DensnavError(
                 f"derivatives must be one of {DERIVATIVES}, got {self.derivatives!r}"
             )
         if self.difference not in DIFFERENCES:
             raise DensnavError(f"difference must be one of {DIFFERENCES}, got {self.difference!r}")
-        if isinstance(self.dictionary, str):
-            box = box or self.box
-            if box is None:
-                raise DensnavError(f"dictionary {self.dictionary!r}: a box is needed to build it")
-            return make_dictionary(self.dictionary, box)
-        return self.dictionary
+        return resolve_dictionary(self.dictionary, box, self.box)
 
     def _start(self, dictionary: Dictionary, n_inputs: int) -> None:
         self.dictionary_ = dictionary
         self._acc = StatisticsAccumulator(dictionary, n_inputs, method=self.method)
+        self.method_ = self._acc.method
 
-    def _samples(self, X, U, Xdot, episode_ends, dt, attrs=None):
+    def _samples(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        Xdot: np.ndarray | None,
+        episode_ends: np.ndarray | None,
+        dt: float | None,
+        attrs: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X, U, Xdot = check_samples(self.dictionary_, X, U, Xdot, "GeneratorEDMD")
-        use_fd = self.derivatives == "finite_difference" or (
-            self.derivatives == "auto" and Xdot is None
-        )
-        if not use_fd:
+        if not uses_finite_differences(self.derivatives, Xdot is not None):
             if Xdot is None:
                 raise DensnavError(
                     "GeneratorEDMD: derivatives='xdot' but no xdot given (use "
@@ -298,13 +411,29 @@ class GeneratorEDMD:
         return finite_differences(X, U, ends, float(dt), scheme)
 
     # -- fitting -----------------------------------------------------------------------------
-    def fit(self, X, U, Xdot=None, *, episode_ends=None, dt=None, attrs=None) -> GeneratorEDMD:
+    def fit(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        Xdot: np.ndarray | None = None,
+        *,
+        episode_ends: np.ndarray | None = None,
+        dt: float | None = None,
+        attrs: dict[str, Any] | None = None,
+    ) -> GeneratorEDMD:
         """Fit on arrays (rows of samples); see :meth:`partial_fit`."""
         self._acc = None
         return self.partial_fit(X, U, Xdot, episode_ends=episode_ends, dt=dt, attrs=attrs)
 
     def partial_fit(
-        self, X, U, Xdot=None, *, episode_ends=None, dt=None, attrs=None
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        Xdot: np.ndarray | None = None,
+        *,
+        episode_ends: np.ndarray | None = None,
+        dt: float | None = None,
+        attrs: dict[str, Any] | None = None,
     ) -> GeneratorEDMD:
         """Add samples to the statistics and re-solve.
 
@@ -315,10 +444,15 @@ class GeneratorEDMD:
             (exclusive row ends, default one episode) describe the rows).
         attrs
             Dataset attributes used to pick the difference scheme.
+
+        Returns
+        -------
+        GeneratorEDMD
+            self, with the attributes re-solved from all samples seen since :meth:`fit`.
         """
         if getattr(self, "_acc", None) is None:
             U_arr = np.asarray(U)
-            self._start(self._resolve(None), U_arr.shape[1] if U_arr.ndim == 2 else 0)
+            self._start(self.resolve_dictionary(), U_arr.shape[1] if U_arr.ndim == 2 else 0)
         Xs, Us, Xd = self._samples(X, U, Xdot, episode_ends, dt, attrs)
         if Us.shape[1] != self._acc.n_inputs:
             raise DensnavError(
@@ -327,7 +461,9 @@ class GeneratorEDMD:
         self._acc.update(Xs, Us, Xd)
         return self._solve()
 
-    def fit_dataset(self, dataset, episodes=None) -> GeneratorEDMD:
+    def fit_dataset(
+        self, dataset: TrajectoryDataset, episodes: np.ndarray | None = None
+    ) -> GeneratorEDMD:
         """Fit on a :class:`densnav_data.dataset.TrajectoryDataset`, chunk by chunk.
 
         Parameters
@@ -337,43 +473,27 @@ class GeneratorEDMD:
         episodes
             Optional episode indices (or boolean mask over episodes) to use (e.g. the training
             split); default all.
-        """
-        from tqdm.auto import tqdm
 
-        dictionary = self._resolve(dataset.box)
-        self._start(dictionary, len(dataset.control_names))
-        keep = None
-        if episodes is not None:
-            episodes = np.asarray(episodes)
-            if episodes.dtype == bool:
-                keep = episodes.copy()
-            else:
-                keep = np.zeros(dataset.n_episodes, dtype=bool)
-                keep[episodes] = True
-        use_fd = self.derivatives == "finite_difference" or (
-            self.derivatives == "auto" and not dataset.has_xdot
-        )
+        Returns
+        -------
+        GeneratorEDMD
+            self.
+        """
+        dictionary = self.resolve_dictionary(dataset.box)
+        self._start(dictionary, dataset.n_inputs)
+        keep = episode_mask(episodes, dataset.n_episodes)
+        use_fd = uses_finite_differences(self.derivatives, dataset.has_xdot)
         if not use_fd and not dataset.has_xdot:
             raise DensnavError(
                 f"{getattr(dataset, 'path', 'dataset')}: has no xdot; use derivatives="
                 "'finite_difference' (or 'auto')"
             )
-        bar = tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not self.progress)
-        for chunk in dataset.iter_chunks(rows=self.chunk_rows):
-            rows = len(chunk.x)
-            x, u, xd, ids = chunk.x, chunk.u, chunk.xdot, np.asarray(chunk.episode_ids)
-            if keep is not None:
-                sel = keep[ids]
-                x, u, ids = x[sel], u[sel], ids[sel]
-                xd = None if xd is None else xd[sel]
-            if len(x):
-                Xs, Us, Xd = self._samples(
-                    x, u, None if use_fd else xd, episode_ends_from_ids(ids), dataset.dt,
-                    dataset.attrs,
-                )
-                self._acc.update(Xs, Us, Xd)
-            bar.update(rows)
-        bar.close()
+        for x, u, xd, ids in dataset_chunks(dataset, self.chunk_rows, keep, self.progress):
+            Xs, Us, Xd = self._samples(
+                x, u, None if use_fd else xd, episode_ends_from_ids(ids), dataset.dt,
+                dataset.attrs,
+            )
+            self._acc.update(Xs, Us, Xd)
         return self._solve()
 
     def fit_statistics(self, stats: SufficientStatistics, dictionary: Dictionary) -> GeneratorEDMD:
@@ -401,9 +521,7 @@ class GeneratorEDMD:
     # -- use -----------------------------------------------------------------------------------
     def predict_dpsi(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Predicted ``d/dt Psi(x)`` (N, D) for inputs U: ``Psi(X) @ L(u)^T`` row-wise."""
-        P = self.dictionary_.eval(X)
-        W = np.hstack([np.ones((len(X), 1)), np.asarray(U, dtype=float)])
-        return np.einsum("nj,nk,jik->ni", W, P, self.generators_)
+        return predict_dpsi(self.generators_, self.dictionary_, X, U)
 
     def predict_fields(self, X: np.ndarray) -> np.ndarray:
         """Regressed vector fields (N, m+1, n) at the rows of X."""

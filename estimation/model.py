@@ -18,7 +18,7 @@ merged with more data), a data summary, diagnostics and provenance.
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +31,12 @@ from estimation.duality import ProjectedOperators, pf_generators, weak_form_matr
 from estimation.operators import ANALYTIC_MODELS, GeneratorOperators, VectorFieldOperators
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.statistics import SufficientStatistics
+
+if TYPE_CHECKING:
+    from estimation.discrete import DiscreteEDMD
+    from estimation.edmd import GeneratorEDMD
+
+__all__ = ["KIND", "MODES", "OperatorModel", "jsonable", "load_operators"]
 
 KIND = "operator_model"
 MODES = ("fields", "projected")
@@ -90,7 +96,7 @@ class OperatorModel:
     @classmethod
     def from_estimator(
         cls,
-        estimator,
+        estimator: GeneratorEDMD | DiscreteEDMD,
         data: dict[str, Any] | None = None,
         diagnostics: dict[str, Any] | None = None,
         settings: dict[str, Any] | None = None,
@@ -146,10 +152,10 @@ class OperatorModel:
             "n_inputs": self.n_inputs,
             "n_features": self.dictionary.n_features,
             "convention": "L_j[i,k]: (grad psi_i . f_j) ~ sum_k L_j[i,k] psi_k; W_j = L_j M",
-            "data": _jsonable(self.data),
-            "diagnostics": _jsonable(self.diagnostics),
-            "settings": _jsonable(self.settings),
-            "provenance": _jsonable(self.provenance),
+            "data": jsonable(self.data),
+            "diagnostics": jsonable(self.diagnostics),
+            "settings": jsonable(self.settings),
+            "provenance": jsonable(self.provenance),
         }
         out = write_artifact(path, KIND, header, arrays, overwrite=overwrite)
         self.path = str(out)
@@ -172,14 +178,14 @@ class OperatorModel:
                    settings=h.get("settings"), provenance=h.get("provenance"), path=str(path))
 
 
-def _jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays (and non-finite floats) into JSON-safe values."""
+def jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays (and non-finite floats, as strings) into JSON-safe values."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, float | np.floating):

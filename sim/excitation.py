@@ -10,6 +10,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -89,13 +90,14 @@ class Excitation:
         mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         a = np.exp(-dt / self.tau)
         noise = rng.standard_normal((n_steps, self.m)) * (self.std * half)
+        # z_0 = noise_0 (stationary start), z_k = a z_{k-1} + sqrt(1 - a^2) noise_k: one IIR
+        # filter pass over the steps (lfilter keeps the recursion's operation order).
         out = np.empty((n_steps, self.m))
-        z = noise[0]  # stationary start
-        c = np.sqrt(1.0 - a * a)
-        for k in range(n_steps):
-            if k:
-                z = a * z + c * noise[k]
-            out[k] = z
+        out[0] = noise[0]
+        if n_steps > 1:
+            out[1:] = lfilter(
+                [np.sqrt(1.0 - a * a)], [1.0, -a], noise[1:], axis=0, zi=a * noise[:1]
+            )[0]
         return np.clip(mid + out, lo, hi)
 
 

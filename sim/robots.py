@@ -134,8 +134,8 @@ class Robot:
     state_kind: str
     box: Box
     path: Path | None = None
-    _slices: dict[str, slice] = field(default_factory=dict, repr=False)
-    _template: np.ndarray | None = field(default=None, repr=False)
+    _slices: dict[str, slice] = field(default_factory=dict, init=False, repr=False)
+    _template: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.state_kind not in ("position", "full"):

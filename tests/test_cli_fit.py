@@ -43,6 +43,35 @@ def test_fit_report_and_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "hermite:3" in err and "Traceback" not in err
     assert main(["fit", str(tmp_path / "nope.zarr"), "--out", str(out), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "nope.zarr" in err and "no such dataset" in err and "Traceback" not in err
+
+
+def _one_line_error(capsys, argv, *fragments):
+    assert main(argv + ["--quiet"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    for f in fragments:
+        assert f in err, (f, err)
+
+
+def test_fit_bad_input_is_one_line(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    X, U, _, ends = zoh_single_integrator(rng, 4, 10, 0.05)
+    small = write_dataset(tmp_path / "small.zarr", X, U, U, ends, 0.05, robot="velocity")
+    out = str(tmp_path / "m.npz")
+    # 4 episodes (round(0.1 * 4) = 0 held out) x 10 rows = 40 samples: rank 40 < 135
+    # regressors D (m + 1) of legendre:8 (D = 45) with m = 2
+    _one_line_error(capsys, ["fit", str(small), "--dictionary", "legendre:8", "--out", out],
+                    "G has rank 40 < 135 = D(m+1) regressors", "N = 40 samples", "ridge > 0")
+    _one_line_error(capsys, ["fit", str(small), "--out", out, "--holdout", "1.5"],
+                    "--holdout must be in [0, 1), got 1.5")
+    _one_line_error(capsys, ["fit", str(small), "--out", out, "--derivatives", "discrete",
+                             "--scheduler", "tcp://127.0.0.1:1"], "--scheduler", "not discrete")
+    _one_line_error(capsys, ["fit", str(small), "--dictionary", "rbf:grid=3", "--out", out],
+                    "rbf:grid=3")
+    assert not Path(out).exists()  # nothing half-written
 
 
 def test_fit_without_xdot_uses_backward_differences(tmp_path, capsys):

@@ -67,9 +67,11 @@ def test_rows_follow_the_end_of_hold_convention(tmp_path):
     np.testing.assert_allclose(ep["t"], 0.05 * (np.arange(len(ep["t"])) + 1), rtol=1e-12)
     # stiff servo: qvel at the end of the hold equals the held input (r^S * 2 ~ 1e-17)
     np.testing.assert_allclose(ds.xdot, ds.u, rtol=0, atol=1e-12)
-    # the held input drives the NEXT positions: x_k - x_{k-1} ~ u_k dt (tau/dt = 0.2% lag)
+    # the held input drives the NEXT positions: x_k - x_{k-1} = u_k dt + tau e_0 (1 - r^S) with
+    # |e_0| = |qvel(t_{k-1}) - u_k| <= 2 (ctrlrange [-1, 1]), so |dx - u_k dt| <= 2 tau
+    tau = load_robot().time_constant
     dx = np.diff(ep["x"], axis=0)
-    np.testing.assert_allclose(dx, ep["u"][1:] * 0.05, atol=2 * 2e-3 * 0.05)
+    np.testing.assert_allclose(dx, ep["u"][1:] * 0.05, rtol=0, atol=2 * tau * (1 + 1e-6))
 
 
 def test_truncation_at_the_box(tmp_path):
@@ -118,10 +120,21 @@ def test_zero_and_ou_excitation(tmp_path):
     u = exc.sample(rng, 20000, 0.05)[:, 0]
     a = np.exp(-0.05 / 0.5)
     n_eff = 20000 * (1 - a) / (1 + a)  # effective sample size of an AR(1)
-    assert abs(np.corrcoef(u[:-1], u[1:])[0, 1] - a) < 4 * (1 - a * a) / np.sqrt(20000)
+    # lag-1 sample autocorrelation of an AR(1): asymptotic std sqrt((1 - a^2) / N) (Bartlett)
+    assert abs(np.corrcoef(u[:-1], u[1:])[0, 1] - a) < 4 * np.sqrt((1 - a * a) / 20000)
     assert abs(u.std() - 0.2) < 4 * 0.2 / np.sqrt(2 * n_eff)
     assert abs(u.mean()) < 4 * 0.2 / np.sqrt(n_eff)
     assert np.all(np.abs(exc.sample(rng, 500, 0.05)) <= 1.0)
+    # exactly the recursion z_0 = e_0, z_k = a z_{k-1} + sqrt(1 - a^2) e_k on the same normals
+    wide = Excitation("ou", (-5.0, -5.0), (5.0, 5.0), tau=0.3, std=0.1)  # clipping never acts
+    got = wide.sample(np.random.default_rng(7), 300, 0.05)
+    e = np.random.default_rng(7).standard_normal((300, 2)) * 0.5
+    b, z = np.exp(-0.05 / 0.3), np.empty((300, 2))
+    z[0] = e[0]
+    for k in range(1, 300):
+        z[k] = b * z[k - 1] + np.sqrt(1 - b * b) * e[k]
+    np.testing.assert_array_equal(got, z)
+    assert wide.sample(np.random.default_rng(7), 1, 0.05).shape == (1, 2)
 
 
 def test_initial_states_by_rejection():

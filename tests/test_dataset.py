@@ -189,6 +189,23 @@ def test_invalid_store(store, how, message):
     assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
+def test_nan_beyond_the_first_read_chunk_names_its_global_row(tmp_path):
+    """Validation reads in CHUNK_ROWS blocks; the reported row is the store's, not the block's."""
+    from densnav_data.dataset import CHUNK_ROWS
+
+    T = 1000
+    n_ep = CHUNK_ROWS // T + 3  # the last episodes lie in the second validation block
+    rng = np.random.default_rng(1)
+    eps = [{"x": rng.normal(size=(T, 2)), "u": rng.normal(size=(T, 2)), "xdot": np.zeros((T, 2)),
+            "t": (np.arange(T) + 1) * 0.1} for _ in range(n_ep)]
+    path = _write(tmp_path / "big.zarr", eps, chunk_rows=8192)
+    bad_row = (n_ep - 1) * T + 17
+    zarr.open_group(str(path), mode="r+")["data/u"][bad_row, 0] = np.nan
+    with pytest.raises(DensnavError, match=rf"data/u holds NaN or Inf \(first at row {bad_row}\) "
+                       rf"in episode {n_ep - 1}$"):
+        TrajectoryDataset.open(path)
+
+
 def test_missing_and_non_zarr_paths(tmp_path):
     with pytest.raises(DensnavError, match="no such dataset"):
         TrajectoryDataset.open(tmp_path / "nothing.zarr")

@@ -65,8 +65,10 @@ def test_spec_and_dict_round_trip(spec):
 @pytest.mark.parametrize("bad", ["legendre", "legendre:x", "chebyshev:3", "rbf:grid=3",
                                  "rbf:grid=a,width=1", "rbf:grid=3,width=0", "ortho:nope"])
 def test_bad_specs_raise(bad):
-    with pytest.raises(DensnavError, match="spec|rbf|width"):
+    with pytest.raises(DensnavError, match="spec|rbf|width") as info:
         make_dictionary(bad, BOX)
+    msg = str(info.value)
+    assert bad.removeprefix("ortho:") in msg and "\n" not in msg  # names the culprit, one line
 
 
 def test_dimension_mismatch_raises():

@@ -78,3 +78,22 @@ def test_discrete_bad_input():
     with pytest.raises(DensnavError, match="generator must be"):
         X, U, ends = _pairs(np.random.default_rng(3), 100, 0.1)
         DiscreteEDMD(d, generator="logm").fit(X, U, dt=0.1, episode_ends=ends)
+
+
+def test_discrete_bad_input_names_the_culprit():
+    d = make_dictionary("legendre:2", BOX)
+    X, U, ends = _pairs(np.random.default_rng(4), 100, 0.1)
+    with pytest.raises(DensnavError, match=r"u must be \(N, m\) with N = 200, got shape \(200,\)"):
+        DiscreteEDMD(d).fit(X, U[:, 0], dt=0.1, episode_ends=ends)
+    for dt in (0.0, -0.1, float("nan")):
+        with pytest.raises(DensnavError, match="dt must be a finite number > 0"):
+            DiscreteEDMD(d).fit(X, U, dt=dt, episode_ends=ends)
+    bad = X.copy()
+    bad[7, 0] = np.inf
+    with pytest.raises(DensnavError, match="x holds NaN or Inf.*row 7"):
+        DiscreteEDMD(d).fit(bad, U, dt=0.1, episode_ends=ends)
+    est = DiscreteEDMD(d).fit(X, U, dt=0.1, episode_ends=ends)
+    with pytest.raises(DensnavError, match="u has 1 columns, earlier data had 2"):
+        est.partial_fit(X, U[:, :1], dt=0.1, episode_ends=ends)
+    with pytest.raises(DensnavError, match="3 columns but dictionary legendre:2 is 2-dimensional"):
+        DiscreteEDMD(d).fit(np.zeros((200, 3)), U, dt=0.1, episode_ends=ends)

@@ -48,6 +48,9 @@ def test_dask_fit_equals_in_memory(cluster, store, derivatives):
     assert ds.to_dask(rows=1000)["x"].numblocks[0] > 3
     assert est.n_samples_ == ref.n_samples_
     assert _rel(est.generators_, ref.generators_) <= 1e-10
+    again = fit_dask(GeneratorEDMD("legendre:6", derivatives=derivatives), ds,
+                     scheduler=cluster.scheduler_address, rows=1000)
+    assert np.array_equal(again.generators_, est.generators_)  # merged in block order: same bits
     local = fit_dask(GeneratorEDMD("legendre:6", derivatives=derivatives), ds, rows=1500)
     assert _rel(local.generators_, ref.generators_) <= 1e-10
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from est_synthetic import uniform_samples, zoh_single_integrator
+from est_synthetic import uniform_samples, write_dataset, zoh_single_integrator
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -35,7 +35,7 @@ def test_single_integrator_exact(spec, method):
     est = GeneratorEDMD(d, method=method).fit(X, U, U)
     err = generator_error(est.generators_, d, "analytic:single-integrator")
     assert est.generators_.shape == (3, 45, 45)
-    assert est.n_samples_ == 4000 and est.rank_ == 135
+    assert est.n_samples_ == 4000 and est.rank_ == 135 and est.method_ == method
     assert max(err["per_operator"]) <= 1e-8, err
 
 
@@ -179,8 +179,55 @@ def test_no_xdot_and_short_episodes():
         GeneratorEDMD(d).fit(X, U)
     with pytest.raises(DensnavError, match="episodes too short.*longest episode has 1 rows"):
         GeneratorEDMD(d, derivatives="auto").fit(X, U, episode_ends=np.arange(1, 31), dt=0.1)
-    with pytest.raises(DensnavError, match="too short"):
+    with pytest.raises(DensnavError, match=r"central finite differences: longest episode has 2 "
+                       r"rows, need >= 3"):
         finite_differences(X, U, np.arange(2, 31, 2), 0.1, "central")
+    with pytest.raises(DensnavError, match="dt must be positive, got 0.0"):
+        finite_differences(X, U, [30], 0.0, "backward")
+    with pytest.raises(DensnavError, match="scheme must be backward|forward|central, got 'euler'"):
+        finite_differences(X, U, [30], 0.1, "euler")
+    with pytest.raises(DensnavError, match="finite differences need dt"):
+        GeneratorEDMD(d, derivatives="finite_difference").fit(X, U)
+
+
+def test_bad_settings_name_the_culprit():
+    d = make_dictionary("legendre:3", BOX)
+    X, U = uniform_samples(np.random.default_rng(11), 200)
+    cases = [
+        (GeneratorEDMD(d, ridge=-1.0), r"ridge must be a finite number >= 0, got -1.0"),
+        (GeneratorEDMD(d, ridge=float("nan")), r"ridge must be a finite number >= 0, got nan"),
+        (GeneratorEDMD(d, derivatives="qvel"), r"derivatives must be one of .*got 'qvel'"),
+        (GeneratorEDMD(d, difference="upwind"), r"difference must be one of .*got 'upwind'"),
+        (GeneratorEDMD("legendre:3"), r"dictionary 'legendre:3': a box is needed"),
+        (GeneratorEDMD(d, method="fast"), r"method must be auto\|moments\|direct, got 'fast'"),
+    ]
+    for est, message in cases:
+        with pytest.raises(DensnavError, match=message) as info:
+            est.fit(X, U, U)
+        assert "\n" not in str(info.value)
+    with pytest.raises(DensnavError, match=r"u must be \(N, m\) with N = 200, got shape \(200,\)"):
+        GeneratorEDMD(d).fit(X, U[:, 0], U)
+    est = GeneratorEDMD(d).fit(X, U, U)
+    with pytest.raises(DensnavError, match="u has 1 columns, earlier data had 2"):
+        est.partial_fit(X, U[:, :1], U)
+
+
+def test_partial_fit_equals_one_fit():
+    """Statistics are sums: two partial fits give the one-shot fit to rounding."""
+    rng = np.random.default_rng(12)
+    X, U = uniform_samples(rng, 3000)
+    Xdot = U + 0.2 * np.cos(X)
+    d = make_dictionary("legendre:5", BOX)
+    ref = GeneratorEDMD(d).fit(X, U, Xdot)
+    est = GeneratorEDMD(d).fit(X[:1000], U[:1000], Xdot[:1000]).partial_fit(
+        X[1000:], U[1000:], Xdot[1000:]
+    )
+    assert est.n_samples_ == 3000
+    scale = np.abs(ref.generators_).max()
+    np.testing.assert_allclose(est.generators_, ref.generators_, rtol=0, atol=1e-11 * scale)
+    # same data, same settings -> the same bits
+    again = GeneratorEDMD(d).fit(X, U, Xdot)
+    assert np.array_equal(again.generators_, ref.generators_)
 
 
 def test_ill_conditioned_warning_suggests_ridge():
@@ -233,6 +280,35 @@ def test_double_integrator_four_states():
     Xdot = np.hstack([X[:, 2:], U])
     d = make_dictionary("legendre:3", box)
     est = GeneratorEDMD(d).fit(X, U, Xdot)
-    assert est._acc.method == "direct"  # moments do not pay off in 4-D
+    assert est.method_ == "direct"  # moments do not pay off in 4-D
     err = generator_error(est.generators_, d, double_integrator())
     assert err["max"] <= 1e-8, err
+
+
+def test_episode_selection_is_validated(tmp_path):
+    from densnav_data.dataset import TrajectoryDataset
+
+    rng = np.random.default_rng(13)
+    X, U, Xd, ends = zoh_single_integrator(rng, 10, 20, 0.05)
+    ds = TrajectoryDataset.open(write_dataset(tmp_path / "d.zarr", X, U, Xd, ends, 0.05))
+    est = GeneratorEDMD("legendre:3")
+    assert est.fit_dataset(ds, episodes=[0, 2, 4, 6, 8]).n_samples_ == 5 * 20
+    mask = np.arange(10) % 2 == 0
+    np.testing.assert_array_equal(GeneratorEDMD("legendre:3").fit_dataset(ds, mask).generators_,
+                                  est.generators_)
+    with pytest.raises(DensnavError, match="episodes: index 10 out of range for 10 episodes"):
+        GeneratorEDMD("legendre:3").fit_dataset(ds, episodes=[1, 10])
+    with pytest.raises(DensnavError, match=r"boolean mask has shape \(9,\), the dataset has 10"):
+        GeneratorEDMD("legendre:3").fit_dataset(ds, episodes=mask[:9])
+
+
+def test_multistep_needs_a_horizon():
+    from estimation.diagnostics import multistep_error
+
+    d = make_dictionary("legendre:2", BOX)
+    L = np.zeros((3, d.n_features, d.n_features))
+    eps = [{"x": np.zeros((5, 2)), "u": np.zeros((5, 2))}]
+    with pytest.raises(DensnavError, match="horizon must be >= 1 step, got 0"):
+        multistep_error(L, d, eps, 0.1, horizon=0)
+    with pytest.raises(DensnavError, match="no held-out episode has 2 rows"):
+        multistep_error(L, d, [{"x": np.zeros((1, 2)), "u": np.zeros((1, 2))}], 0.1)

@@ -65,3 +65,16 @@ def test_load_operators(model, tmp_path):
         load_operators("analytic:unicycle")
     with pytest.raises(DensnavError, match="no such file"):
         load_operators(str(tmp_path / "missing.npz"))
+
+
+def test_package_exports_resolve():
+    import estimation
+    import estimation.edmd
+    import estimation.model
+
+    for name in estimation.__all__:
+        assert getattr(estimation, name) is not None, name
+    assert estimation.GeneratorEDMD is estimation.edmd.GeneratorEDMD
+    assert estimation.load_operators is estimation.model.load_operators
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        estimation.nope  # noqa: B018

@@ -164,3 +164,14 @@ def test_velocity_robot_tracks_its_command():
     # and the lag is actually there (bound not vacuous): the largest jumps show ~tau/dt * e0
     big = e0 > 1.0
     np.testing.assert_allclose(np.abs(fd - U)[big], (tau / dt) * e0[big], rtol=1e-3)
+
+
+def test_package_exports_resolve():
+    import sim
+    import sim.robots
+
+    for name in sim.__all__:
+        assert getattr(sim, name) is not None, name
+    assert sim.load_robot is sim.robots.load_robot
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        sim.nope  # noqa: B018

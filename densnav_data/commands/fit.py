@@ -165,7 +165,9 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
             Xe, Ue, Xde = X, U, np.concatenate([e["xdot"] for e in eps])
             source = "xdot"
         else:
-            source = pick_difference(ds.attrs)
+            source = mode if mode in ("backward", "forward", "central") else pick_difference(
+                ds.attrs
+            )
             Xe, Ue, Xde = finite_differences(X, U, ends, ds.dt, source)
         heldout["dpsi_relative_error"] = diag.dpsi_error(L, dictionary, Xe, Ue, Xde)
         heldout["dpsi_reference"] = source
@@ -232,9 +234,9 @@ def _print_report(r: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     report = fit_report(args)
     if args.json:
-        from estimation.model import _jsonable
+        from estimation.model import jsonable
 
-        sys.stdout.write(json.dumps(_jsonable(report), sort_keys=True) + "\n")
+        sys.stdout.write(json.dumps(jsonable(report), sort_keys=True) + "\n")
     else:
         _print_report(report)
     return 0
