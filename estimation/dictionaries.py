@@ -11,7 +11,8 @@ Every dictionary has the same small interface (rows of samples everywhere):
 Kinds: total-degree Legendre polynomials scaled to the box and normalised (``legendre:8``,
 the default; Gram matrix = identity), raw monomials (``monomial:8``), Gaussian RBFs with a
 constant function (``rbf:grid=10,width=0.25``), and an orthonormalised wrapper of any of them
-(``ortho:rbf:grid=10,width=0.25``).
+(``ortho:rbf:grid=10,width=0.25``), and multi-resolution RBFs refined on the objective's peaks
+(``mrrbf:...``, see :mod:`estimation.adaptive`).
 """
 
 from __future__ import annotations
@@ -346,9 +347,13 @@ def make_dictionary(spec: str | dict[str, Any], box: Box) -> Dictionary:
             return RBFDictionary.on_grid(box, int(kv["grid"]), float(kv["width"]))
         except ValueError as exc:
             raise DensnavError(f"dictionary spec {spec!r}: {exc}") from exc
+    if spec.startswith("mrrbf:"):
+        from estimation.adaptive import parse_mrrbf_spec  # built on RBFDictionary
+
+        return parse_mrrbf_spec(spec, box)
     raise DensnavError(
         f"dictionary spec {spec!r} does not parse; use legendre:DEG, monomial:DEG, "
-        "rbf:grid=K,width=W or ortho:<spec>"
+        "rbf:grid=K,width=W, mrrbf:grid=K,width=W,levels=W1/W2,half=H,peaks=X/Y or ortho:<spec>"
     )
 
 

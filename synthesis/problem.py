@@ -1,0 +1,170 @@
+"""Navigation problems: domain, equilibrium, delta_0, objective m(x,t), unsafe sets, u_max.
+
+A problem is read from a TOML file (vocabulary in ``synthesis/problems/README.md``) or a dict,
+validated on construction (every error names the field), and written back with ``to_dict()``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
+from synthesis.densities import InitialDensity, parse_initial
+from synthesis.objective import ObjectiveTerm, parse_term
+from synthesis.regions import Region, parse_region
+from synthesis.spec import as_rows, check_keys, number, vector
+
+TOP_KEYS = ("name", "description", "robot", "equilibrium", "u_max", "domain", "initial",
+            "objective", "unsafe", "synthesis", "stabilization", "evaluation")
+SYNTHESIS_KEYS = ("dictionary", "solver", "grid", "boundary_points", "quadrature_nodes", "floor",
+                  "ridge", "orthonormalize", "certificate", "boundary_flux")
+EVALUATION_KEYS = ("horizon", "control_dt", "n_rollouts", "seed")
+
+
+class NavigationProblem:
+    """A validated navigation problem (see the module docstring).
+
+    Attributes
+    ----------
+    name, robot : str
+    box : Box
+    equilibrium : (n,) array
+    u_max : float or (m,) array
+    initial : InitialDensity (``pdf``, ``sample``, ``mass``)
+    terms : list[ObjectiveTerm] (each ``.basis(X)``, ``.weight.value(t)``, ``.order``)
+    unsafe : list[Region] (each ``.contains(X)``, ``.gamma``, ``.name``)
+    synthesis, stabilization, evaluation : dict (optional defaults, free-form sections)
+    """
+
+    def __init__(self, spec: dict[str, Any], *, source: str = "problem",
+                 base_dir: Path | None = None) -> None:
+        self._spec = spec
+        self.source = source
+        check_keys(spec, TOP_KEYS, source, ("domain", "initial", "objective", "u_max"))
+        self.name = str(spec.get("name", "problem"))
+        self.description = str(spec.get("description", ""))
+        self.robot = str(spec.get("robot", "velocity"))
+        dom = spec["domain"]
+        check_keys(dom, ("lo", "hi"), f"{source}: domain", ("lo", "hi"))
+        lo = vector(dom["lo"], None, f"{source}: domain.lo")
+        hi = vector(dom["hi"], len(lo), f"{source}: domain.hi")
+        self.box = Box(tuple(lo), tuple(hi))
+        n = self.box.n
+        self.equilibrium = vector(spec.get("equilibrium", np.zeros(n)), n, f"{source}: equilibrium")
+        if not self.box.contains(self.equilibrium[None])[0]:
+            raise DensnavError(f"{source}: equilibrium {self.equilibrium.tolist()} lies outside "
+                               f"the domain {self.box.to_dict()}")
+        um = spec["u_max"]
+        if isinstance(um, list):
+            self.u_max: float | np.ndarray = vector(um, None, f"{source}: u_max")
+            if np.any(self.u_max <= 0):
+                raise DensnavError(f"{source}: u_max must be > 0, got {um!r}")
+        else:
+            self.u_max = number(um, f"{source}: u_max", positive=True)
+        self.initial: InitialDensity = parse_initial(spec["initial"], self.box,
+                                                     f"{source}: initial", base_dir)
+        if self.initial.mass <= 0:
+            raise DensnavError(f"{source}: initial density has no mass inside the domain")
+        obj = spec["objective"]
+        if isinstance(obj, dict):
+            obj = [obj]
+        if not isinstance(obj, list) or not obj:
+            raise DensnavError(
+                f"{source}: objective must be a non-empty list of [[objective]] terms")
+        self.terms: list[ObjectiveTerm] = [
+            parse_term(t, self.box, f"{source}: objective[{k}]") for k, t in enumerate(obj)]
+        uns = spec.get("unsafe", [])
+        if isinstance(uns, dict):
+            uns = [uns]
+        self.unsafe: list[Region] = [
+            parse_region(r, self.box, f"{source}: unsafe[{k}]", k) for k, r in enumerate(uns)]
+        self.synthesis = dict(spec.get("synthesis", {}))
+        check_keys(self.synthesis, SYNTHESIS_KEYS, f"{source}: synthesis")
+        self.stabilization = dict(spec.get("stabilization", {"kind": "none"}))
+        self.stabilization.setdefault("kind", "none")
+        self.evaluation = dict(spec.get("evaluation", {}))
+        check_keys(self.evaluation, EVALUATION_KEYS, f"{source}: evaluation")
+        for r in self.unsafe:
+            if r.gamma == 0 and r.contains(self.equilibrium[None])[0]:
+                raise DensnavError(f"{source}: unsafe region {r.name!r} (gamma = 0) contains the "
+                                   "equilibrium")
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_toml(cls, path: str | Path) -> NavigationProblem:
+        """Read and validate a problem file."""
+        path = Path(path)
+        if not path.is_file():
+            raise DensnavError(f"{path}: no such problem file")
+        try:
+            spec = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise DensnavError(f"{path}: not valid TOML ({exc})") from exc
+        return cls(spec, source=str(path), base_dir=path.parent)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NavigationProblem:
+        """Validate a problem given as a mapping (inverse of :meth:`to_dict`)."""
+        return cls(dict(d), source=f"problem {d.get('name', '')!s}".strip())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON/TOML-able specification (as given, validated)."""
+        return _plain(self._spec)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_dims(self) -> int:
+        return self.box.n
+
+    def u_max_vector(self, m: int) -> np.ndarray:
+        """u_max as an (m,) array (a scalar bound is broadcast)."""
+        u = np.asarray(self.u_max, dtype=float).reshape(-1)
+        if u.size == 1:
+            return np.full(m, float(u[0]))
+        if u.size != m:
+            raise DensnavError(
+                f"{self.source}: u_max has {u.size} entries, the model has {m} inputs")
+        return u
+
+    def weights(self, t: np.ndarray | float) -> np.ndarray:
+        """w_i(t) for all terms, shape (len(t), n_terms)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return np.stack([term.weight.value(t) for term in self.terms], axis=1)
+
+    def bases(self, X: np.ndarray) -> np.ndarray:
+        """b_i(X) for all terms, shape (N, n_terms)."""
+        X = as_rows(X, self.n_dims, f"{self.source}: objective")
+        return np.stack([term.basis(X) for term in self.terms], axis=1)
+
+    def objective_density(self, X: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+        """m(x, t) = sum_i w_i(t) b_i(x) at the rows of X; t scalar or (N,)."""
+        B = self.bases(X)
+        t = np.asarray(t, dtype=float)
+        if t.ndim == 0:
+            return B @ self.weights(t)[0]
+        return np.sum(B * self.weights(t), axis=1)
+
+    @property
+    def max_order(self) -> int:
+        return max(term.order for term in self.terms)
+
+    def __repr__(self) -> str:
+        return (f"NavigationProblem(name={self.name!r}, n={self.n_dims}, terms={len(self.terms)}, "
+                f"unsafe={len(self.unsafe)}, u_max={self.u_max})")
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
