@@ -1,16 +1,85 @@
-"""`densnav bench` (placeholder until its issue lands; replace this module wholesale)."""
+"""``densnav bench``: every method on every suite problem, from the same samples of delta_0.
+
+Prints the table (objective with standard error, J / J_reference, unsafe entry fraction,
+occupation against gamma, converged fraction, solve time) and writes ``table.txt``,
+``results.json`` (rows + provenance) and ``figures/<problem>.png`` to ``--out``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
+from pathlib import Path
 
 from densnav_data.errors import DensnavError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("bench", help="(not yet available)")
+    from densnav_data.benchmark_suite import DEFAULT_METHODS, SuiteSettings
+
+    d = SuiteSettings()
+    p = subparsers.add_parser(
+        "bench",
+        help="run the navigation benchmark suite (densnav vs baselines vs the reference bound)",
+        description=__doc__,
+    )
+    p.add_argument("--problems", nargs="+", metavar="P",
+                   help="suite problem names or problem TOML files (default: the whole suite in "
+                        "synthesis/problems/suite)")
+    p.add_argument("--methods", nargs="+", metavar="M", default=list(DEFAULT_METHODS),
+                   help=f"methods to run (default: {' '.join(DEFAULT_METHODS)})")
+    p.add_argument("--rollouts", type=int, default=d.n_rollouts,
+                   help=f"samples of delta_0 per problem, shared by all methods (default "
+                        f"{d.n_rollouts})")
+    p.add_argument("--reference-rollouts", type=int, default=d.n_reference,
+                   help=f"how many of them the open-loop reference is computed on (default "
+                        f"{d.n_reference}; 0 = all)")
+    p.add_argument("--horizon", type=float, default=d.horizon,
+                   help=f"closed-loop horizon in s (default {d.horizon:g}; tail beyond it "
+                        "accounted for)")
+    p.add_argument("--control-dt", type=float, default=d.control_dt,
+                   help=f"control period in s (default {d.control_dt:g})")
+    p.add_argument("--backend", choices=("mujoco", "rk4"), default=d.backend,
+                   help="closed-loop evaluation: MuJoCo (default) or model-based RK4")
+    p.add_argument("--dataset", default=d.dataset,
+                   help="trajectory dataset for densnav-data (default the shipped "
+                        "datasets/velocity-robot.zarr)")
+    p.add_argument("--dictionary", default=None,
+                   help="synthesis dictionary spec for both densnav methods (default: each "
+                        "problem's [synthesis] dictionary)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default runs/bench-<UTC time>)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the delta_0 samples")
+    p.add_argument("--no-figures", action="store_true", help="skip the per-problem figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise DensnavError("'bench' is not available yet")
+    from densnav_data.benchmark_suite import SuiteSettings, run_suite, write_suite
+
+    if args.rollouts < 2:
+        raise DensnavError(f"--rollouts must be >= 2 (standard errors), got {args.rollouts}")
+    if args.reference_rollouts is not None and args.reference_rollouts < 0:
+        raise DensnavError(f"--reference-rollouts must be >= 0, got {args.reference_rollouts}")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    settings = SuiteSettings(
+        n_rollouts=args.rollouts, n_reference=args.reference_rollouts or None, seed=args.seed,
+        horizon=args.horizon, control_dt=args.control_dt, backend=args.backend,
+        dataset=args.dataset, dictionary=args.dictionary, quiet=args.quiet,
+    )
+    out = Path(args.out) if args.out else Path("runs") / time.strftime(
+        "bench-%Y%m%dT%H%M%SZ", time.gmtime())
+    t0 = time.perf_counter()
+    result = run_suite(args.problems, args.methods, settings)
+    paths = write_suite(result, out, figures=not args.no_figures)
+    print(result.table())
+    print(f"\n{len(result.rows)} runs in {time.perf_counter() - t0:.1f} s; seed {args.seed}, "
+          f"{args.rollouts} rollouts per problem ({settings.backend}), reference on "
+          f"{settings.n_reference or args.rollouts}")
+    print(f"table:   {paths['table']}\nresults: {paths['results']}")
+    figs = [str(v) for k, v in paths.items() if k.startswith("figure:")]
+    if figs:
+        print(f"figures: {Path(figs[0]).parent}/ ({len(figs)} files)")
+    return 0

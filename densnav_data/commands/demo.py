@@ -1,16 +1,63 @@
-"""`densnav demo` (placeholder until its issue lands; replace this module wholesale)."""
+"""``densnav demo``: the whole pipeline on the paper's Example 2 (velocity robot).
+
+Shipped dataset (or ``--collect``) -> generator EDMD fit -> convex program -> MuJoCo closed-loop
+evaluation -> run folder with metrics.json, recording.rrd (rerun) and figure.png.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from densnav_data.errors import DensnavError
+EPILOG = """\
+examples:
+  densnav demo                       # run folder under runs/
+  densnav demo --out runs/my-demo
+  densnav demo --collect             # collect a fresh dataset first
+  densnav replay runs/my-demo        # open the recording afterwards
+"""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("demo", help="(not yet available)")
+    p = subparsers.add_parser(
+        "demo", help="run the whole pipeline on the paper's Example 2 and write a run folder",
+        description=__doc__.splitlines()[0], epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", default=None, help="run folder (default: a fresh folder under runs/)")
+    p.add_argument("--problem", default=None,
+                   help="problem TOML (default synthesis/problems/example2-wide.toml)")
+    p.add_argument("--dataset", default=None,
+                   help="trajectory dataset (default datasets/velocity-robot.zarr)")
+    p.add_argument("--collect", action="store_true",
+                   help="collect a fresh dataset into the run folder instead")
+    p.add_argument("--rollouts", type=int, default=None, help="Monte-Carlo rollouts")
+    p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
+    p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise DensnavError("'demo' is not available yet")
+    from densnav_data.pipeline import fresh_run_dir, run_pipeline
+
+    out = args.out or fresh_run_dir()
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    res = run_pipeline(
+        out, problem=args.problem, dataset=args.dataset, collect=args.collect,
+        n_rollouts=args.rollouts, horizon=args.horizon, control_dt=args.control_dt,
+        seed=args.seed, progress=not args.quiet, log=log,
+    )
+    print(res.evaluation.table())
+    total = sum(res.timings.values())
+    print(f"\ndemo finished in {total:.1f} s "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()))
+    print(f"run folder   {res.run_dir}")
+    print(f"recording    {res.paths['recording']}")
+    print(f"figure       {res.paths['figure']}")
+    print(f"metrics      {res.paths['metrics']}")
+    print(f"\nopen it:     densnav replay {res.run_dir}        (native rerun viewer)")
+    print(f"             densnav replay {res.run_dir} --web  (web viewer on localhost)")
+    print(f"             densnav replay {res.run_dir} --print (text summary)")
+    return 0

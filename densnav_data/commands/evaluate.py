@@ -1,16 +1,107 @@
-"""`densnav evaluate` (placeholder until its issue lands; replace this module wholesale)."""
+"""``densnav evaluate``: MuJoCo closed-loop evaluation of a controller on a problem.
+
+``densnav evaluate --problem P.toml --controller CTRL --out RUN_DIR [--rollouts R]
+[--horizon T] [--control-dt DT] [--seed S] [--robot NAME|MJCF] [--quiet]`` runs R rollouts from
+samples of delta_0 on R copies of the robot in one MuJoCo model and writes ``metrics.json``,
+``recording.rrd`` (rerun, with its blueprint) and ``figure.png`` into RUN_DIR. CTRL is a
+controller artifact from ``densnav synthesize`` or ``baseline:NAME`` (synthesis.baselines).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from densnav_data.errors import DensnavError
 
+EPILOG = """\
+examples:
+  densnav evaluate --problem synthesis/problems/example2-wide.toml --controller ctrl.npz \\
+      --out runs/ex2
+  densnav evaluate --problem P.toml --controller baseline:proportional --out runs/p --rollouts 200
+  densnav replay runs/ex2          # open the recording
+
+Defaults for --rollouts/--horizon/--control-dt come from the problem's [evaluation] section,
+else 500 rollouts, T = 500 s (tail beyond T bounded and reported) and 0.1 s.
+"""
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("evaluate", help="(not yet available)")
+    p = subparsers.add_parser(
+        "evaluate", help="evaluate a controller in MuJoCo closed loop (metrics, rerun, figure)",
+        description=__doc__.splitlines()[0], epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--problem", required=True, help="problem TOML file")
+    p.add_argument("--controller", required=True,
+                   help="controller / stabilised-policy artifact (.npz) or baseline:NAME")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--rollouts", type=int, default=None, help="Monte-Carlo rollouts R")
+    p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
+    p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    p.add_argument("--robot", default=None,
+                   help="robot name or MJCF path (default: the problem's robot)")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="physics steps per control period (default: auto)")
+    p.add_argument("--radius", type=float, default=None,
+                   help="convergence radius around the equilibrium (default 5%% of the domain)")
+    p.add_argument("--reference-rollouts", type=int, default=200,
+                   help="initial states for the open-loop reference bound (0: skip)")
+    p.add_argument("--reference-seconds", type=float, default=20.0,
+                   help="time budget of the reference (obstacles: seconds per state; default 20)")
+    p.add_argument("--no-recording", action="store_true", help="skip recording.rrd")
+    p.add_argument("--no-figure", action="store_true", help="skip figure.png")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
+def load_policy(spec: str, problem):
+    """A policy artifact (controller or stabilised policy) or ``baseline:NAME`` as a policy."""
+    if spec.startswith("baseline:"):
+        from synthesis.baselines import make_baseline
+
+        return make_baseline(spec.split(":", 1)[1], problem)
+    path = Path(spec)
+    if not path.is_file():
+        raise DensnavError(f"--controller {spec}: no such file (or use baseline:NAME)")
+    try:  # reads stabilised policies (issue 6) and plain controllers
+        from synthesis.stabilization import load_policy as load_any
+    except ImportError:
+        from synthesis.controller import DensityController
+
+        return DensityController.load(path)
+    return load_any(str(path))
+
+
 def run(args: argparse.Namespace) -> int:
-    raise DensnavError("'evaluate' is not available yet")
+    from densnav_data.evaluation import check_controller_matches, evaluate
+    from synthesis import NavigationProblem
+
+    problem = NavigationProblem.from_toml(args.problem)
+    policy = load_policy(args.controller, problem)
+    check_controller_matches(problem, policy, where=f"--controller {args.controller}")
+    n = args.rollouts or int(problem.evaluation.get("n_rollouts", 500))
+    result = evaluate(
+        problem, policy, robot=args.robot, n_rollouts=n, horizon=args.horizon,
+        control_dt=args.control_dt, seed=args.seed, substeps=args.substeps,
+        convergence_radius=args.radius, reference_rollouts=args.reference_rollouts,
+        reference_seconds=args.reference_seconds,
+        progress=not (args.quiet or args.json),
+    )
+    result.provenance["settings"].update({"problem_file": str(args.problem),
+                                          "controller": str(args.controller)})
+    paths = result.save(args.out, recording=not args.no_recording, figure=not args.no_figure)
+    if args.json:
+        print(json.dumps(result.metrics, default=str))
+        return 0
+    print(result.table())
+    print()
+    for key, path in paths.items():
+        print(f"{key:<10} {path}")
+    if "recording" in paths:
+        print(f"\nopen the recording:  densnav replay {args.out}   (--web for the browser, "
+              "--print for a summary)")
+    return 0

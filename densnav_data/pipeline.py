@@ -1,0 +1,233 @@
+"""The whole pipeline on one problem: dataset -> fit -> synthesise -> evaluate -> run folder.
+
+``run_pipeline`` is what ``densnav demo`` runs on the default scenario, the paper's Example 2
+(wide delta_0) on the velocity robot, from the shipped dataset ``datasets/velocity-robot.zarr``
+(or a freshly collected one). The run folder holds::
+
+    problem.toml      the problem (copied)
+    model.npz         operator model (generator EDMD fit, artifact kind operator_model)
+    controller.npz    recovered feedback (artifact kind controller)
+    metrics.json      evaluation metrics (keys documented in the file and in evaluation.METRIC_KEYS)
+    recording.rrd     rerun recording with its blueprint (``densnav replay RUN_DIR``)
+    figure.png        the paper's Fig. 1 for this controller
+    pipeline.json     stage timings, settings and provenance
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from densnav_data.errors import DensnavError
+from densnav_data.provenance import provenance
+
+DEFAULT_PROBLEM = "example2-wide"
+DEFAULT_DATASET = "datasets/velocity-robot.zarr"
+
+
+def repo_root() -> Path:
+    """The checkout holding ``densnav_data`` (where ``datasets/`` lives)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def default_problem_path(name: str = DEFAULT_PROBLEM) -> Path:
+    """Path of a problem shipped in ``synthesis/problems`` (by name, without ``.toml``)."""
+    path = Path(str(resources.files("synthesis").joinpath("problems", f"{name}.toml")))
+    if not path.is_file():
+        raise DensnavError(f"{path}: shipped problem {name!r} not found")
+    return path
+
+
+def default_dataset_path() -> Path:
+    """The shipped dataset (``datasets/velocity-robot.zarr`` in the checkout)."""
+    return repo_root() / DEFAULT_DATASET
+
+
+def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:
+    """A new, not yet existing folder ``base/prefix-YYYYmmdd-HHMMSS[-k]``."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base = Path(base)
+    path = base / f"{prefix}-{stamp}"
+    k = 1
+    while path.exists():
+        path = base / f"{prefix}-{stamp}-{k}"
+        k += 1
+    return path
+
+
+@dataclass
+class PipelineResult:
+    """What :func:`run_pipeline` produced."""
+
+    run_dir: Path
+    paths: dict[str, Path]
+    metrics: dict[str, Any]
+    timings: dict[str, float]
+    evaluation: Any = None
+    synthesis: Any = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def run_pipeline(
+    out: str | Path,
+    *,
+    problem: str | Path | None = None,
+    dataset: str | Path | None = None,
+    collect: bool = False,
+    collect_episodes: int = 300,
+    collect_steps: int = 200,
+    fit_dictionary: str = "legendre:8",
+    fit_drift: bool = False,
+    dictionary: str | None = None,
+    solver: str | None = None,
+    n_rollouts: int | None = None,
+    horizon: float | None = None,
+    control_dt: float | None = None,
+    seed: int = 0,
+    reference_rollouts: int = 200,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> PipelineResult:
+    """Run dataset -> fit -> synthesise -> evaluate and write the run folder ``out``.
+
+    Parameters
+    ----------
+    out
+        Run folder (created; files in it are replaced).
+    problem
+        Problem TOML (default the shipped ``example2-wide``).
+    dataset
+        Trajectory dataset (default the shipped ``datasets/velocity-robot.zarr``).
+    collect
+        Collect a fresh dataset into ``out/dataset.zarr`` instead (``collect_episodes`` x
+        ``collect_steps`` periods, uniform excitation, seeded by ``seed``).
+    fit_dictionary
+        Estimation dictionary of the generator EDMD.
+    fit_drift
+        Fit a drift generator (default False: the velocity robot's known structure x' = u).
+    dictionary, solver
+        Synthesis dictionary and solver (default: the problem's ``[synthesis]`` section). A
+        problem whose ``[stabilization]`` kind is not ``none`` is synthesised with
+        ``synthesis.stabilization.stabilize`` (issue 6) instead of ``synthesize``.
+    n_rollouts, horizon, control_dt, seed, reference_rollouts
+        Evaluation settings (default: the problem's ``[evaluation]`` section, else 500 / 500 s /
+        0.1 s).
+    progress
+        Progress bars.
+    log
+        Where stage messages go.
+    """
+    from densnav_data.dataset import TrajectoryDataset
+    from densnav_data.evaluation import evaluate
+    from estimation.edmd import GeneratorEDMD
+    from estimation.model import OperatorModel
+    from synthesis import NavigationProblem, synthesize
+
+    run_dir = Path(out)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    paths: dict[str, Path] = {}
+    problem_path = Path(problem) if problem is not None else default_problem_path()
+    prob = NavigationProblem.from_toml(problem_path)
+    shutil.copyfile(problem_path, run_dir / "problem.toml")
+    paths["problem"] = run_dir / "problem.toml"
+
+    # 1. data
+    t0 = time.perf_counter()
+    if collect:
+        from sim.collect import collect as collect_data
+
+        ds_path = run_dir / "dataset.zarr"
+        log(f"[1/4] collecting {collect_episodes} episodes x {collect_steps} steps -> {ds_path}")
+        collect_data(ds_path, prob.robot, n_episodes=collect_episodes, n_steps=collect_steps,
+                     box=prob.box, seed=seed, overwrite=True, progress=progress)
+    else:
+        ds_path = Path(dataset) if dataset is not None else default_dataset_path()
+        if not ds_path.exists():
+            raise DensnavError(f"{ds_path}: dataset not found (pass --collect to collect one)")
+        log(f"[1/4] dataset {ds_path}")
+    ds = TrajectoryDataset.open(ds_path)
+    paths["dataset"] = ds_path
+    timings["data"] = time.perf_counter() - t0
+
+    # 2. fit
+    t0 = time.perf_counter()
+    log(f"[2/4] generator EDMD ({fit_dictionary}, drift {'fitted' if fit_drift else 'known = 0'})"
+        f" on {ds.n_samples} samples / {ds.n_episodes} episodes")
+    est = GeneratorEDMD(fit_dictionary, fit_drift=fit_drift,
+                        derivatives="xdot" if ds.has_xdot else "finite_difference",
+                        progress=progress).fit_dataset(ds)
+    data_summary = {
+        "path": str(ds_path), "n_samples": int(ds.n_samples), "n_episodes": int(ds.n_episodes),
+        "dt": float(ds.dt), "robot": ds.robot_name,
+        "model_hash": (ds.attrs.get("robot") or {}).get("model_hash"),
+        "seed": ds.attrs.get("seed"), "schema": ds.attrs.get("schema"),
+    }
+    model = OperatorModel.from_estimator(
+        est, data=data_summary,
+        settings={"dictionary": fit_dictionary, "fit_drift": fit_drift},
+    )
+    model.save(run_dir / "model.npz")
+    paths["model"] = run_dir / "model.npz"
+    operators = model.operators("fields")
+    timings["fit"] = time.perf_counter() - t0
+
+    # 3. synthesise
+    t0 = time.perf_counter()
+    syn_dict = dictionary or prob.synthesis.get("dictionary")
+    syn_solver = solver or prob.synthesis.get("solver", "highs")
+    kind = str(prob.stabilization.get("kind", "none"))
+    log(f"[3/4] synthesis ({syn_dict or 'default dictionary'}, {syn_solver}, stabilization "
+        f"{kind})")
+    if kind != "none":  # issue 6's mechanisms (absorbing set, alternating)
+        from synthesis.stabilization import save_policy, stabilize
+
+        syn = stabilize(prob, operators, syn_dict)
+        controller = syn.controller
+        save_policy(controller, str(run_dir / "controller.npz"))
+    else:
+        syn = synthesize(prob, operators, dictionary=syn_dict, solver=syn_solver)
+        controller = syn.controller
+        controller.save(run_dir / "controller.npz")
+    paths["controller"] = run_dir / "controller.npz"
+    timings["synthesis"] = time.perf_counter() - t0
+    log(f"      status {syn.status}, predicted objective {syn.objective_predicted:.6g} "
+        f"({syn.n_variables} variables, {syn.n_constraints} constraints)")
+
+    # 4. evaluate
+    t0 = time.perf_counter()
+    ev = prob.evaluation
+    n_rollouts = int(n_rollouts or ev.get("n_rollouts", 500))
+    log(f"[4/4] MuJoCo closed loop: {n_rollouts} rollouts")
+    result = evaluate(
+        prob, controller, n_rollouts=n_rollouts, horizon=horizon, control_dt=control_dt,
+        seed=seed, reference_rollouts=reference_rollouts, progress=progress,
+    )
+    timings["evaluate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result.provenance["settings"].update({"dataset": str(ds_path), "fit_dictionary": fit_dictionary,
+                                          "synthesis_dictionary": syn_dict, "solver": syn_solver})
+    saved = result.save(run_dir, extra_properties={"dataset": data_summary})
+    paths.update(saved)
+    timings["write"] = time.perf_counter() - t0
+    settings = {
+        "problem": str(problem_path), "dataset": str(ds_path), "collect": collect,
+        "fit_dictionary": fit_dictionary, "fit_drift": fit_drift, "dictionary": syn_dict,
+        "solver": syn_solver, "n_rollouts": n_rollouts, "seed": seed,
+    }
+    summary = syn.summary() if hasattr(syn, "summary") else {
+        k: getattr(syn, k, None) for k in ("status", "objective_predicted", "n_variables",
+                                           "n_constraints", "build_seconds", "solve_seconds")}
+    doc = {"timings_seconds": timings, "synthesis": summary,
+           "provenance": provenance(**settings)}
+    (run_dir / "pipeline.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    paths["pipeline"] = run_dir / "pipeline.json"
+    return PipelineResult(run_dir=run_dir, paths=paths, metrics=result.metrics, timings=timings,
+                          evaluation=result, synthesis=syn, settings=settings)

@@ -1,0 +1,746 @@
+"""Reference bound: the open-loop optimum of the navigation objective, per initial condition.
+
+For every initial state ``x0`` the best trajectory under the same control bound
+(componentwise ``|u_j| <= u_max``, as the program's ``|rho_bar_j| <= u_max rho``), the same
+domain and the same hard safety constraints maximises
+
+    J_ref(x0) = int_0^T sum_i w_i(t) b_i(x(t)) dt,           T = horizon (None: infinity).
+
+No feedback can do better from ``x0`` (a feedback is one admissible open-loop input per
+initial state), so ``J_achieved / J_reference`` is densnav's figure of merit (<= 1 up to
+Monte-Carlo and quadrature error).
+
+Two routes:
+
+* **closed form** (single integrator ``x' = u``, every basis radially non-increasing about one
+  common centre ``c`` with non-negative weights, trajectory clear of hard obstacles): the
+  point of the reachable box ``x0 + [-t u_max, t u_max]^n`` closest to ``c`` is
+  ``clip(c, x0 - t u_max, x0 + t u_max)``, and one trajectory (each coordinate at full speed
+  towards ``c_j`` until it arrives) passes through all of them, so it maximises ``b(x(t))`` at
+  every ``t`` simultaneously;
+* **direct transcription** otherwise (any linear dynamics ``x' = A x + a + B u``): piecewise
+  constant inputs on a graded time grid, exact discretisation, the objective by Gauss nodes per
+  interval, box bounds on ``u`` handled by L-BFGS-B, domain and hard obstacles by a penalty
+  continuation, several starts (zero input, straight to the objective's peak, detours round
+  each hard obstacle). With obstacles the problem is nonconvex: the result is the best local
+  optimum found (a feasible trajectory's value, i.e. a lower bound on the true open-loop
+  optimum).
+
+Probabilistic safety (``gamma > 0``) constrains the ensemble, not a single trajectory; dropping
+it keeps the per-trajectory optimum an upper bound on what any ensemble can do, so only hard
+obstacles (``gamma == 0``) enter the reference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from densnav_data.errors import DensnavError
+
+FieldsFn = Callable[[np.ndarray], np.ndarray]
+
+__all__ = ["ReferenceResult", "reference_objective", "closed_form_single_integrator",
+           "RelaxationBounds", "relaxation_bounds"]
+
+
+@dataclass
+class ReferenceResult:
+    """Per-initial-condition reference values and how each was obtained.
+
+    Attributes
+    ----------
+    values : (R,) open-loop optimum per initial condition.
+    method : (R,) ``"closed_form"`` or ``"transcription"``.
+    feasible : (R,) whether the returned trajectory satisfies the hard constraints
+        (checked at every grid node; always True for the closed form).
+    horizon : the horizon used (``inf`` for the infinite horizon).
+    settings : solver settings recorded for provenance.
+    """
+
+    values: np.ndarray
+    method: np.ndarray
+    feasible: np.ndarray
+    horizon: float
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- problem access
+
+
+def _terms(problem: Any) -> list[Any]:
+    terms = list(getattr(problem, "terms", []))
+    if not terms:
+        raise DensnavError("reference: problem has no objective terms")
+    return terms
+
+
+def _basis(term: Any) -> Callable[[np.ndarray], np.ndarray]:
+    return term.basis
+
+
+def _weight(term: Any) -> Callable[[np.ndarray], np.ndarray]:
+    return lambda t: np.asarray(term.weight.value(np.asarray(t, dtype=float)), dtype=float)
+
+
+def _hard_regions(problem: Any) -> list[Any]:
+    regions = getattr(problem, "unsafe", []) or []
+    return [r for r in regions if float(getattr(r, "gamma", 0.0)) == 0.0]
+
+
+def _attr(obj: Any, *names: str) -> Any:
+    for nm in names:
+        if obj is None:
+            return None
+        if isinstance(obj, dict) and nm in obj:
+            return obj[nm]
+        if hasattr(obj, nm) and not callable(getattr(obj, nm)):
+            return getattr(obj, nm)
+    return None
+
+
+def _region_distance(region: Any, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Penetration depth ``max(0, margin-free inside depth)`` and its gradient, (N,), (N, n)."""
+    kind = _attr(region, "kind")
+    N, n = X.shape
+    grad = np.zeros((N, n))
+    if kind == "disk" or kind == "ball":
+        c = np.asarray(_attr(region, "center", "centre"), dtype=float)
+        r = float(_attr(region, "radius"))
+        k = c.shape[0]
+        d = X[:, :k] - c
+        nrm = np.sqrt(np.einsum("ij,ij->i", d, d)) + 1e-12
+        depth = r - nrm
+        grad[:, :k] = -d / nrm[:, None]
+        return depth, grad
+    if kind == "box":
+        lo = np.asarray(_attr(region, "lo"), dtype=float)
+        hi = np.asarray(_attr(region, "hi"), dtype=float)
+        k = lo.shape[0]
+        Y = X[:, :k]
+        to_lo, to_hi = Y - lo, hi - Y  # inside: both positive
+        gaps = np.concatenate([to_lo, to_hi], axis=1)  # (N, 2k)
+        j = np.argmin(gaps, axis=1)
+        depth = gaps[np.arange(N), j]
+        sign = np.where(j < k, 1.0, -1.0)
+        grad[np.arange(N), j % k] = sign
+        return depth, grad
+    raise DensnavError(
+        f"reference: unsafe region {getattr(region, 'name', region)!r} of kind {kind!r} has no "
+        "distance function (disk and box are supported)"
+    )
+
+
+# --------------------------------------------------------------------------- dynamics
+
+
+def _u_max_vector(problem: Any, m: int) -> np.ndarray:
+    u = np.asarray(problem.u_max, dtype=float).reshape(-1)
+    if u.size == 1:
+        return np.full(m, float(u[0]))
+    if u.size != m:
+        raise DensnavError(f"reference: u_max has {u.size} entries, the dynamics have {m} inputs")
+    return u
+
+
+def _single_integrator_fields(n: int) -> FieldsFn:
+    def fields(X: np.ndarray) -> np.ndarray:
+        F = np.zeros((X.shape[0], n + 1, n))
+        F[:, 1:, :] = np.eye(n)
+        return F
+
+    return fields
+
+
+def _default_fields(problem: Any, fields_fn: FieldsFn | None) -> FieldsFn:
+    if fields_fn is not None:
+        return fields_fn
+    robot = str(getattr(problem, "robot", "velocity"))
+    if robot == "velocity":
+        return _single_integrator_fields(problem.box.n)
+    raise DensnavError(
+        f"reference: robot {robot!r} has no built-in model; pass fields_fn (X -> (N, m+1, n))"
+    )
+
+
+def _identify_linear(fields_fn: FieldsFn, box: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x' = A x + a + B u`` from the vector fields (DensnavError if not of that form)."""
+    rng = np.random.default_rng(12345)
+    Xs = box.sample(rng, 24) if hasattr(box, "sample") else rng.uniform(box.lo, box.hi, (24, box.n))
+    F = np.asarray(fields_fn(Xs), dtype=float)
+    N, m1, n = F.shape
+    B = F[0, 1:, :].T  # (n, m)
+    scale = max(1.0, float(np.abs(F).max()))
+    if np.abs(F[:, 1:, :] - F[:1, 1:, :]).max() > 1e-8 * scale:
+        raise DensnavError("reference: input fields are not constant; the transcription needs "
+                           "linear dynamics x' = A x + a + B u")
+    Z = np.hstack([Xs, np.ones((N, 1))])
+    coef, *_ = np.linalg.lstsq(Z, F[:, 0, :], rcond=None)
+    if np.abs(Z @ coef - F[:, 0, :]).max() > 1e-8 * scale:
+        raise DensnavError("reference: drift is not affine; the transcription needs linear "
+                           "dynamics x' = A x + a + B u")
+    return coef[:n].T, coef[n], B
+
+
+def _is_single_integrator(A: np.ndarray, a: np.ndarray, B: np.ndarray) -> bool:
+    n = A.shape[0]
+    return (B.shape == (n, n) and np.allclose(A, 0) and np.allclose(a, 0)
+            and np.allclose(B, np.eye(n)))
+
+
+# --------------------------------------------------------------------------- time integrals
+
+
+def _integral_of_weight(w: Callable, t0: np.ndarray, t1: float) -> np.ndarray:
+    """``int_{t0}^{t1} w`` per entry of t0 (t1 may be inf: doubling segments until negligible)."""
+    t0 = np.asarray(t0, dtype=float)
+    s, gw = np.polynomial.legendre.leggauss(16)
+
+    def seg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        mid, half = 0.5 * (a + b), 0.5 * (b - a)
+        T = mid[:, None] + half[:, None] * s[None, :]
+        return half * (w(T.ravel()).reshape(T.shape) @ gw)
+
+    if np.isfinite(t1):
+        total = np.zeros_like(t0)
+        edges = np.linspace(0.0, 1.0, 65)
+        for k in range(64):
+            a = t0 + (t1 - t0) * edges[k]
+            b = t0 + (t1 - t0) * edges[k + 1]
+            total += seg(a, b)
+        return total
+    total = np.zeros_like(t0)
+    a, length = t0.copy(), 1.0
+    for _ in range(60):
+        part = seg(a, a + length)
+        total += part
+        a = a + length
+        if np.all(np.abs(part) <= 1e-13 * np.maximum(np.abs(total), 1e-300)) and length > 1e3:
+            return total
+        length *= 1.5
+    raise DensnavError("reference: the objective weights do not decay; pass a finite horizon")
+
+
+def _infinite_end(weights: list[Callable], rel: float = 1e-10) -> float:
+    """A time after which every weight's remaining integral is below ``rel`` of its total."""
+    ends = []
+    for w in weights:
+        total = float(_integral_of_weight(w, np.zeros(1), np.inf)[0])
+        hi = 1.0
+        while abs(float(_integral_of_weight(w, np.array([hi]), np.inf)[0])) > rel * abs(total):
+            hi *= 2.0
+            if hi > 1e8:
+                raise DensnavError("reference: the objective weights decay too slowly")
+        ends.append(hi)
+    return max(ends)
+
+
+# --------------------------------------------------------------------------- closed form
+
+
+def _radial_center(term: Any, box: Any) -> np.ndarray | None:
+    """Centre ``c`` if the term's basis is radially non-increasing about ``c`` (else None)."""
+    b = _basis(term)
+    cand = None
+    for obj in (b, getattr(b, "__self__", None), term, _attr(term, "basis_spec", "spec")):
+        c = _attr(obj, "center", "centre")
+        if c is not None:
+            cand = np.asarray(c, dtype=float).ravel()
+            break
+    if cand is None or cand.shape[0] != box.n:
+        return None
+    # numerical check: b(c + r v) depends on r only and does not increase with r
+    rng = np.random.default_rng(7)
+    r = np.linspace(0.0, float(np.max(box.widths)) * 1.5, 41)
+    V = rng.normal(size=(6, box.n))
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    P = cand[None, None, :] + r[None, :, None] * V[:, None, :]
+    vals = np.asarray(b(P.reshape(-1, box.n)), dtype=float).reshape(6, r.size)
+    scale = max(1e-12, float(np.abs(vals).max()))
+    if np.abs(vals - vals[:1]).max() > 1e-9 * scale:
+        return None
+    if np.any(np.diff(vals, axis=1) > 1e-12 * scale):
+        return None
+    return cand
+
+
+def closed_form_single_integrator(
+    basis: Callable[[np.ndarray], np.ndarray],
+    weight: Callable[[np.ndarray], np.ndarray],
+    center: np.ndarray,
+    u_max: float | np.ndarray,
+    X0: np.ndarray,
+    horizon: float | None = None,
+    nodes: int = 24,
+) -> np.ndarray:
+    """``J_ref(x0) = int_0^T w(t) b(clip(c, x0 - t u_max, x0 + t u_max)) dt`` per row of X0.
+
+    Valid for ``x' = u``, ``|u_j| <= u_max``, ``b`` radially non-increasing about ``c`` and
+    ``w >= 0``. Integrated piecewise between the coordinates' arrival times with ``nodes``
+    Gauss points per piece (the integrand is smooth there), then the parked tail exactly
+    ``b(c) int_{t_arrive}^T w``.
+    """
+    X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+    c = np.asarray(center, dtype=float)
+    T = np.inf if horizon is None else float(horizon)
+    u_max = np.broadcast_to(np.asarray(u_max, dtype=float), c.shape)
+    arrive = np.abs(c[None, :] - X0) / u_max  # (R, n)
+    brk = np.sort(np.concatenate([np.zeros((X0.shape[0], 1)), arrive], axis=1), axis=1)
+    brk = np.minimum(brk, T)
+    s, gw = np.polynomial.legendre.leggauss(nodes)
+    total = np.zeros(X0.shape[0])
+    for k in range(brk.shape[1] - 1):
+        a, b = brk[:, k], brk[:, k + 1]
+        half = 0.5 * (b - a)
+        t = 0.5 * (a + b)[:, None] + half[:, None] * s[None, :]  # (R, q)
+        X = np.clip(c[None, None, :], X0[:, None, :] - t[..., None] * u_max,
+                    X0[:, None, :] + t[..., None] * u_max)
+        vals = np.asarray(basis(X.reshape(-1, c.size)), dtype=float).reshape(t.shape)
+        wv = weight(t.ravel()).reshape(t.shape)
+        total += half * ((wv * vals) @ gw)
+    t_arr = brk[:, -1]
+    bc = float(np.asarray(basis(c[None, :]), dtype=float)[0])
+    live = t_arr < T
+    if np.any(live):
+        total[live] += bc * _integral_of_weight(weight, t_arr[live], T)
+    return total
+
+
+# --------------------------------------------------------------------------- transcription
+
+
+@dataclass
+class _Transcription:
+    """Linear maps from (x0, U) to the states at the Gauss nodes and interval ends."""
+
+    t_nodes: np.ndarray  # (Q,)
+    a_nodes: np.ndarray  # (Q,) quadrature weights (time)
+    P: np.ndarray  # (Q + K, n, n)   node/end states = P x0 + S u + r
+    S: np.ndarray  # (Q + K, n, K m)
+    r: np.ndarray  # (Q + K, n)
+    edges: np.ndarray  # (K + 1,)
+    n_q: int  # number of Gauss nodes (first n_q rows), then K ends
+
+
+def _time_grid(T: float, span: float, n_fine: int, growth: float) -> np.ndarray:
+    t_fine_end = min(T, 2.5 * span)
+    edges = list(np.linspace(0.0, t_fine_end, n_fine + 1))
+    h = t_fine_end / n_fine
+    while edges[-1] < T * (1 - 1e-12):
+        h *= growth
+        edges.append(min(T, edges[-1] + h))
+    if T - edges[-2] < 0.25 * (edges[-2] - edges[-3]) and len(edges) > 3:
+        edges.pop(-2)
+    return np.asarray(edges)
+
+
+def _build_transcription(A: np.ndarray, a: np.ndarray, B: np.ndarray, edges: np.ndarray,
+                         n_gauss: int) -> _Transcription:
+    n, m = B.shape
+    K = edges.size - 1
+    s, gw = np.polynomial.legendre.leggauss(n_gauss)
+    frac = 0.5 * (s + 1.0)
+    aug = np.zeros((n + m + 1, n + m + 1))
+    aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m] = A, B, a
+
+    def disc(tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        E = scipy.linalg.expm(aug * tau)
+        return E[:n, :n], E[:n, n:n + m], E[:n, n + m]
+
+    Q = K * n_gauss
+    P = np.zeros((Q + K, n, n))
+    S = np.zeros((Q + K, n, K * m))
+    r = np.zeros((Q + K, n))
+    Pk, Sk, rk = np.eye(n), np.zeros((n, K * m)), np.zeros(n)
+    t_nodes, a_nodes = np.zeros(Q), np.zeros(Q)
+    for k in range(K):
+        h = edges[k + 1] - edges[k]
+        cols = slice(k * m, (k + 1) * m)
+        for q in range(n_gauss):
+            E, G, g = disc(frac[q] * h)
+            row = k * n_gauss + q
+            P[row], S[row], r[row] = E @ Pk, E @ Sk, E @ rk + g
+            S[row][:, cols] += G
+            t_nodes[row] = edges[k] + frac[q] * h
+            a_nodes[row] = 0.5 * h * gw[q]
+        E, G, g = disc(h)
+        Pk, Sk, rk = E @ Pk, E @ Sk, E @ rk + g
+        Sk[:, cols] += G
+        P[Q + k], S[Q + k], r[Q + k] = Pk, Sk, rk
+    return _Transcription(t_nodes, a_nodes, P, S, r, edges, Q)
+
+
+def _objective_and_grad(terms: list[Any], X: np.ndarray, t: np.ndarray, a: np.ndarray,
+                        fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row value sum_q a_q m(X_q, t_q) and dJ/dX; X (R, Q, n)."""
+    R, Q, n = X.shape
+    flat = X.reshape(-1, n)
+    val = np.zeros(R * Q)
+    grad = np.zeros((R * Q, n))
+    tt = np.tile(t, R)
+    for term in terms:
+        w = _weight(term)(tt)
+        b = _basis(term)
+        val += w * np.asarray(b(flat), dtype=float)
+        for j in range(n):
+            e = np.zeros(n)
+            e[j] = fd_step
+            grad[:, j] += w * (np.asarray(b(flat + e), dtype=float)
+                               - np.asarray(b(flat - e), dtype=float)) / (2 * fd_step)
+    aa = np.tile(a, R)
+    J = (aa * val).reshape(R, Q).sum(axis=1)
+    return J, (aa[:, None] * grad).reshape(R, Q, n)
+
+
+def _peak(terms: list[Any], box: Any, T: float) -> np.ndarray:
+    """Grid argmax of the time-integrated objective sum_i (int_0^T w_i) b_i."""
+    G = box.grid(41)
+    total = np.zeros(G.shape[0])
+    for term in terms:
+        wint = float(_integral_of_weight(_weight(term), np.zeros(1), T)[0])
+        total += wint * np.asarray(_basis(term)(G), dtype=float)
+    return G[int(np.argmax(total))]
+
+
+def _steer_controls(X0: np.ndarray, waypoints: list[np.ndarray] | np.ndarray,
+                    edges: np.ndarray, u_max: float | np.ndarray) -> np.ndarray:
+    """Single-integrator inputs (R, K, n): full speed to each waypoint in turn.
+
+    ``waypoints`` is a list of (n,) points shared by all rows or an (R, P, n) array."""
+    R, n = X0.shape
+    K = edges.size - 1
+    U = np.zeros((R, K, n))
+    x = X0.copy()
+    W = np.asarray(waypoints, dtype=float)
+    if W.ndim == 2:
+        W = np.broadcast_to(W[None], (R,) + W.shape)
+    stage = np.zeros(R, dtype=int)
+    rows = np.arange(R)
+    for k in range(K):
+        h = edges[k + 1] - edges[k]
+        target = W[rows, stage]
+        u = np.clip((target - x) / h, -u_max, u_max)
+        U[:, k] = u
+        x = x + h * u
+        done = np.max(np.abs(target - x), axis=1) < 1e-9
+        stage = np.where(done & (stage < W.shape[1] - 1), stage + 1, stage)
+    return U
+
+
+def _free_segments(A: np.ndarray, B: np.ndarray, hard: list[Any], grow: float,
+                   samples: int = 48) -> np.ndarray:
+    """(len(A), len(B)) True where the segment A_i -> B_k avoids every (grown) hard region."""
+    s = np.linspace(0.0, 1.0, samples)
+    P = A[:, None, None, :] + s[None, None, :, None] * (B[None, :, None, :] - A[:, None, None, :])
+    flat = P.reshape(-1, A.shape[1])
+    hit = np.zeros(flat.shape[0], dtype=bool)
+    for reg in hard:
+        try:
+            hit |= np.asarray(reg.contains(flat, grow))
+        except TypeError:
+            hit |= np.asarray(reg.contains(flat))
+    return ~hit.reshape(A.shape[0], B.shape[0], samples).any(axis=2)
+
+
+def _visibility_start(X0: np.ndarray, peak: np.ndarray, box: Any, hard: list[Any],
+                      u_max: np.ndarray, grow: float, per_dim: int = 11) -> np.ndarray:
+    """Per row the fastest collision-free polyline x0 -> (<= 2 via points) -> peak, as
+    waypoints (R, 3, n) (padded with the peak); rows with no free polyline go straight."""
+    V = box.grid(per_dim)
+    ok = np.ones(V.shape[0], dtype=bool)
+    for reg in hard:
+        try:
+            ok &= ~np.asarray(reg.contains(V, 2 * grow))
+        except TypeError:
+            ok &= ~np.asarray(reg.contains(V))
+    V = V[ok]
+    R = X0.shape[0]
+
+    def tt(A: np.ndarray, B: np.ndarray) -> np.ndarray:  # travel time, (len(A), len(B))
+        return np.max(np.abs(A[:, None, :] - B[None, :, :]) / u_max, axis=2)
+
+    pk = peak[None, :]
+    f0p = _free_segments(X0, pk, hard, grow)[:, 0]
+    f0v = _free_segments(X0, V, hard, grow)
+    fvp = _free_segments(V, pk, hard, grow)[:, 0]
+    fvv = _free_segments(V, V, hard, grow)
+    t0v, tvp, tvv = tt(X0, V), tt(V, pk)[:, 0], tt(V, V)
+    big = np.inf
+    direct = np.where(f0p, tt(X0, pk)[:, 0], big)
+    one = np.where(f0v & fvp[None, :], t0v + tvp[None, :], big)  # (R, V)
+    two = np.where(f0v[:, :, None] & fvv[None] & fvp[None, None, :],
+                   t0v[:, :, None] + tvv[None] + tvp[None, None, :], big)  # (R, V, V)
+    W = np.repeat(np.repeat(pk[None], 3, axis=1), R, axis=0)  # (R, 3, n)
+    best1 = np.argmin(one, axis=1)
+    flat2 = two.reshape(R, -1)
+    best2 = np.argmin(flat2, axis=1)
+    c1 = one[np.arange(R), best1]
+    c2 = flat2[np.arange(R), best2]
+    use1 = (c1 < direct) & (c1 <= c2)
+    use2 = (c2 < direct) & (c2 < c1)
+    W[use1, 0] = V[best1[use1]]
+    i2, j2 = np.divmod(best2, V.shape[0])
+    W[use2, 0] = V[i2[use2]]
+    W[use2, 1] = V[j2[use2]]
+    return W
+
+
+def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
+                n_fine: int, growth: float, n_gauss: int, maxiter: int,
+                margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Best local open-loop optimum per row of X0; returns (values, feasible, U)."""
+    box = problem.box
+    terms = _terms(problem)
+    A, a, B = _identify_linear(fields_fn, box)
+    n, m = B.shape
+    u_vec = _u_max_vector(problem, m)
+    u_max = u_vec if m == n else float(u_vec.min())
+    span = float(np.max(box.widths)) / float(u_vec.min())
+    edges = _time_grid(T_end, span, n_fine, growth)
+    K = edges.size - 1
+    tr = _build_transcription(A, a, B, edges, n_gauss)
+    R = X0.shape[0]
+    lo, hi = box.lo_array, box.hi_array
+    hard = _hard_regions(problem)
+    Q = tr.n_q
+    pen_w = np.concatenate([tr.a_nodes, np.full(K, tr.a_nodes.mean())])
+
+    def states(U: np.ndarray) -> np.ndarray:  # U (R, K m) -> (R, Q + K, n)
+        return (np.einsum("qij,rj->rqi", tr.P, X0) + np.einsum("qik,rk->rqi", tr.S, U)
+                + tr.r[None])
+
+    def violation(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-row penalty sum pen_w * viol^2 and its gradient in X."""
+        flat = X.reshape(-1, n)
+        pw = np.tile(pen_w, R)
+        g = np.zeros_like(flat)
+        up, dn = np.maximum(flat - hi, 0), np.maximum(lo - flat, 0)
+        val = pw * ((up**2).sum(1) + (dn**2).sum(1))
+        g += 2 * pw[:, None] * (up - dn)
+        for reg in hard:
+            depth, dg = _region_distance(reg, flat)
+            v = np.maximum(depth + margin, 0.0)
+            val += pw * v**2
+            g += 2 * (pw * v)[:, None] * dg
+        return val.reshape(R, -1).sum(1), g.reshape(X.shape)
+
+    def solve(U0: np.ndarray, mu: float) -> np.ndarray:
+        def f(z: np.ndarray) -> tuple[float, np.ndarray]:
+            U = z.reshape(R, K * m)
+            X = states(U)
+            J, gJ = _objective_and_grad(terms, X[:, :Q], tr.t_nodes, tr.a_nodes)
+            gX = np.zeros_like(X)
+            gX[:, :Q] = -gJ
+            total = -J.sum()
+            if mu > 0:
+                pv, gp = violation(X)
+                total += mu * pv.sum()
+                gX += mu * gp
+            gU = np.einsum("rqi,qik->rk", gX, tr.S)
+            return float(total), gU.ravel()
+
+        res = scipy.optimize.minimize(
+            f, U0.ravel(), jac=True, method="L-BFGS-B",
+            bounds=list(zip(np.tile(-u_vec, R * K), np.tile(u_vec, R * K), strict=True)),
+            options={"maxiter": maxiter, "ftol": 1e-13, "gtol": 1e-9},
+        )
+        return res.x.reshape(R, K * m)
+
+    # starts: straight to the objective's peak; with hard obstacles also the fastest
+    # collision-free polyline through <= 2 via points of a grid (visibility start); the zero
+    # input where no steering start exists (non-single-integrator dynamics)
+    peak = _peak(terms, box, T_end)
+    si = _is_single_integrator(A, a, B)
+    starts = [] if si else [np.zeros((R, K * m))]
+    if si:
+        starts.append(_steer_controls(X0, [peak], edges, u_max).reshape(R, -1))
+        for per_dim in (7, 11) if hard else ():
+            W = _visibility_start(X0, peak, box, hard, u_vec, margin + 0.02, per_dim)
+            starts.append(_steer_controls(X0, W, edges, u_max).reshape(R, -1))
+    mus = [0.0] if not hard and si else [1e1, 1e2, 1e3, 1e4, 1e5]
+    best_val = np.full(R, -np.inf)
+    best_feas = np.zeros(R, dtype=bool)
+    best_U = np.zeros((R, K * m))
+    for U0 in starts:
+        U = U0
+        for mu in mus:
+            U = solve(U, mu * max(1.0, span))
+        X = states(U)
+        J, _ = _objective_and_grad(terms, X[:, :Q], tr.t_nodes, tr.a_nodes)
+        flat = X.reshape(-1, n)
+        ok = box.contains(flat, tol=1e-6).reshape(R, -1).all(1)
+        for reg in hard:
+            ok &= ~np.asarray(reg.contains(flat)).reshape(R, -1).any(1)
+        better = (ok & ~best_feas) | ((ok == best_feas) & (J > best_val))
+        best_val = np.where(better, J, best_val)
+        best_feas = np.where(better, ok, best_feas)
+        best_U[better] = U[better]
+    return best_val, best_feas, best_U.reshape(R, K, m)
+
+
+# --------------------------------------------------------------------------- public entry
+
+
+def reference_objective(
+    problem: Any,
+    X0: np.ndarray,
+    *,
+    horizon: float | None = None,
+    fields_fn: FieldsFn | None = None,
+    method: str = "auto",
+    n_fine: int = 30,
+    growth: float = 1.4,
+    n_gauss: int = 3,
+    maxiter: int = 200,
+    margin: float = 0.01,
+    return_info: bool = False,
+) -> np.ndarray | ReferenceResult:
+    """Open-loop optimum of the problem's objective from each row of ``X0``.
+
+    Parameters
+    ----------
+    problem
+        A :class:`synthesis.problem.NavigationProblem` (uses ``box, u_max, robot, terms,
+        unsafe``).
+    X0
+        (R, n) initial states.
+    horizon
+        Objective horizon T; ``None`` means infinite (weights must decay).
+    fields_fn
+        Vector fields ``X -> (N, m+1, n)`` of ``x' = f_0 + sum_j f_j u_j``; default: the single
+        integrator for the ``velocity`` robot. The transcription needs them linear
+        (``f_0`` affine, ``f_j`` constant).
+    method
+        ``"auto"`` (closed form where valid, transcription elsewhere), ``"closed_form"``
+        (error where it is not valid) or ``"transcription"`` (always transcribe; used to test
+        one against the other).
+    n_fine, growth, n_gauss, maxiter, margin
+        Transcription settings: intervals in the fine initial phase (2.5 box-crossing times),
+        growth factor of the later intervals, Gauss nodes per interval, L-BFGS-B iterations
+        per penalty stage, clearance kept from hard obstacles.
+    return_info
+        Return a :class:`ReferenceResult` instead of the bare values.
+
+    Returns
+    -------
+    numpy.ndarray or ReferenceResult
+        (R,) values ``J_ref(x0)``.
+
+    Raises
+    ------
+    DensnavError
+        Wrong shape of X0, unknown method, non-linear dynamics for the transcription, or
+        non-decaying weights with an infinite horizon.
+    """
+    box = problem.box
+    X0 = np.asarray(X0, dtype=float)
+    if X0.ndim != 2 or X0.shape[1] != box.n:
+        raise DensnavError(f"reference: X0 must have shape (R, {box.n}), got {X0.shape}")
+    if method not in ("auto", "closed_form", "transcription"):
+        raise DensnavError(f"reference: method {method!r} is not auto|closed_form|transcription")
+    fields_fn = _default_fields(problem, fields_fn)
+    terms = _terms(problem)
+    R = X0.shape[0]
+    T = np.inf if horizon is None else float(horizon)
+    values = np.full(R, np.nan)
+    meth = np.full(R, "transcription", dtype=object)
+    feas = np.ones(R, dtype=bool)
+
+    A, a, B = _identify_linear(fields_fn, box)
+    u_max = _u_max_vector(problem, B.shape[1])
+    closed_ok = method != "transcription" and _is_single_integrator(A, a, B)
+    centers = [_radial_center(tm, box) for tm in terms] if closed_ok else [None]
+    closed_ok = closed_ok and all(c is not None for c in centers)
+    if closed_ok:
+        c0 = centers[0]
+        closed_ok = all(np.allclose(c, c0) for c in centers) and box.contains(c0[None])[0]
+        tgrid = np.linspace(0.0, min(T, 1e4), 2001)
+        closed_ok = closed_ok and all(np.all(_weight(tm)(tgrid) >= 0) for tm in terms)
+    todo = np.ones(R, dtype=bool)
+    if closed_ok:
+        vals = np.zeros(R)
+        for tm in terms:
+            vals += closed_form_single_integrator(_basis(tm), _weight(tm), c0, u_max, X0, horizon)
+        # the clip path must avoid hard obstacles
+        hard = _hard_regions(problem)
+        clear = np.ones(R, dtype=bool)
+        if hard:
+            tt = np.linspace(0.0, 2.0 * float(np.max(box.widths)) / float(u_max.min()), 401)
+            P = np.clip(c0[None, None, :], X0[:, None, :] - tt[None, :, None] * u_max,
+                        X0[:, None, :] + tt[None, :, None] * u_max).reshape(-1, box.n)
+            for reg in hard:
+                clear &= ~np.asarray(reg.contains(P)).reshape(R, -1).any(1)
+        values[clear] = vals[clear]
+        meth[clear] = "closed_form"
+        todo = ~clear
+    elif method == "closed_form":
+        raise DensnavError("reference: the closed form needs the single integrator, bases "
+                           "radially non-increasing about one centre and weights >= 0")
+    if np.any(todo):
+        if method == "closed_form":
+            raise DensnavError(f"reference: {int(todo.sum())} initial conditions meet a hard "
+                               "obstacle on the straight path; the closed form does not apply")
+        T_end = T if np.isfinite(T) else _infinite_end([_weight(tm) for tm in terms])
+        v, ok, _ = _transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
+                               maxiter, margin)
+        values[todo] = v
+        feas[todo] = ok
+    if not return_info:
+        return values
+    return ReferenceResult(values=values, method=meth.astype(str), feasible=feas, horizon=T,
+                           settings={"method": method, "n_fine": n_fine, "growth": growth,
+                                     "n_gauss": n_gauss, "maxiter": maxiter, "margin": margin})
+
+
+# --------------------------------------------------------------------------- relaxed cases
+
+
+@dataclass
+class RelaxationBounds:
+    """Bracket of the best single-feedback objective when the program is a relaxation.
+
+    Attributes
+    ----------
+    upper : the program's optimum (several densities each with their own rho_bar: an upper
+        bound on what one feedback achieves when ``relaxed``; a prediction otherwise).
+    lower : the achieved (Monte-Carlo) objective of the recovered feedback, a lower bound on
+        the best single feedback (up to its standard error ``lower_stderr``).
+    relaxed : whether the program relaxes one shared u (K > 1, or several densities).
+    gap : ``(upper - lower) / |upper|``.
+    """
+
+    upper: float
+    lower: float
+    lower_stderr: float
+    relaxed: bool
+    gap: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"upper": self.upper, "lower": self.lower, "lower_stderr": self.lower_stderr,
+                "relaxed": self.relaxed, "gap": self.gap}
+
+
+def relaxation_bounds(result: Any, achieved: float, achieved_stderr: float = 0.0
+                      ) -> RelaxationBounds:
+    """Report the relaxation optimum (upper) beside the achieved objective (lower).
+
+    Parameters
+    ----------
+    result
+        A ``SynthesisResult`` (uses ``objective_predicted`` and ``program.relaxation``; a
+        result without a program counts as relaxed when it has several controller densities).
+    achieved, achieved_stderr
+        Monte-Carlo objective of its controller and its standard error.
+    """
+    upper = float(result.objective_predicted)
+    prog = getattr(result, "program", None)
+    relaxed = bool(getattr(prog, "relaxation", False)) or (
+        prog is not None and sum(b.role in ("objective", "chain")
+                                 for b in getattr(prog, "densities", [])) > 1)
+    gap = (upper - float(achieved)) / max(abs(upper), 1e-300)
+    return RelaxationBounds(upper, float(achieved), float(achieved_stderr), relaxed, float(gap))

@@ -1,0 +1,158 @@
+"""The benchmark suite (densnav_data/benchmark_suite.py, `densnav bench`), reduced settings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from densnav_data import benchmark_suite as bs
+from densnav_data.cli import main
+from densnav_data.errors import DensnavError
+
+# reduced configuration: few rollouts, a shorter horizon (the tail beyond it is accounted for),
+# problems whose reference bound has a closed form (fast)
+FAST = dict(n_rollouts=16, n_reference=6, horizon=120.0, control_dt=0.1, quiet=True)
+PROBLEMS = ["example2-wide", "disk-probabilistic"]
+BASELINES = ["proportional", "potential-field", "density-feedback", "reference"]
+METHODS = ["densnav-model", *BASELINES]
+
+
+def _run() -> bs.SuiteResult:
+    """densnav (1.5 s solve) on Example 2, the baselines on both problems."""
+    a = bs.run_suite(PROBLEMS[:1], METHODS, bs.SuiteSettings(**FAST))
+    b = bs.run_suite(PROBLEMS[1:], BASELINES, bs.SuiteSettings(**FAST))
+    return bs.SuiteResult(rows=a.rows + b.rows, trajectories={**a.trajectories, **b.trajectories},
+                          problems={**a.problems, **b.problems}, settings=a.settings)
+
+
+@pytest.fixture(scope="module")
+def run_twice():
+    return _run(), _run()
+
+
+def test_suite_problems_parse_and_have_cards():
+    names = [p.stem for p in bs.suite_problems()]
+    assert set(names) >= {"example2-wide", "example2-narrow", "disk-hard", "disk-probabilistic",
+                          "two-targets", "u-trap", "force-example2"}
+    card = (bs.SUITE_DIR / "README.md").read_text()
+    for name in names:
+        problem = bs.load_problem(name)
+        assert problem.name == name
+        assert f"`{name}`" in card, f"no card for {name}"
+    hard = bs.load_problem("disk-hard")
+    assert [r.gamma for r in hard.unsafe] == [0.0]
+    assert bs.load_problem("disk-probabilistic").unsafe[0].gamma > 0
+    assert bs.load_problem("two-targets").max_order == 2
+    assert bs.load_problem("force-example2").box.n == 4
+
+
+@pytest.mark.slow
+def test_table_is_reproducible_for_a_fixed_seed(run_twice, tmp_path):
+    a, b = run_twice
+    assert [(r["problem"], r["method"]) for r in a.rows] == [
+        (PROBLEMS[0], m) for m in METHODS] + [(PROBLEMS[1], m) for m in BASELINES]
+    assert all(r["status"] == "ok" for r in a.rows), [r["status"] for r in a.rows]
+    assert bs.comparable(a.rows) == bs.comparable(b.rows)  # same seed, same bits
+    # the printed table differs at most in the solve-time column
+    strip = [line.rsplit("  ", 1)[0] for line in a.table().splitlines()]
+    assert strip == [line.rsplit("  ", 1)[0] for line in b.table().splitlines()]
+    paths = bs.write_suite(a, tmp_path)
+    doc = json.loads(paths["results"].read_text())
+    assert doc["schema"] == "densnav.benchmark_suite"
+    assert doc["provenance"]["settings"]["seed"] == 0
+    assert len(doc["rows"]) == len(a.rows)
+    assert paths["table"].read_text().strip() == a.table().strip()
+    import matplotlib.image as mpimg
+
+    for name in PROBLEMS:
+        img = mpimg.imread(paths[f"figure:{name}"])
+        assert img.shape[0] > 100 and img[..., :3].std() > 0.05  # not blank
+
+
+@pytest.mark.slow
+def test_every_method_starts_from_the_same_samples(run_twice):
+    a, _ = run_twice
+    for name, problem in a.problems.items():
+        X0 = bs.initial_states(problem, FAST["n_rollouts"], 0)
+        starts = [X[:, 0, :] for (p, _m), X in a.trajectories.items() if p == name]
+        n_closed = len(METHODS if name == PROBLEMS[0] else BASELINES) - 1  # not the reference
+        assert len(starts) == n_closed
+        for S in starts:
+            np.testing.assert_array_equal(S, X0[: S.shape[0]])
+
+
+@pytest.mark.slow
+def test_ratios_and_safety_figures_are_consistent(run_twice):
+    a, _ = run_twice
+    rows = {(r["problem"], r["method"]): r for r in a.rows}
+    ref = rows[("example2-wide", "reference")]
+    assert ref["optimality_ratio"] == pytest.approx(1.0)
+    for (prob, method), r in rows.items():
+        # J / J_ref is the mean objective on the reference's initial states over the reference
+        assert r["optimality_ratio"] == pytest.approx(
+            r["objective_on_reference_states"] / r["objective_reference"])
+        if method != "reference":
+            # no feedback beats the per-initial-state open-loop optimum (Monte-Carlo identical
+            # states, so only the time discretisation of the closed loop, ~1e-3, separates them)
+            assert r["optimality_ratio"] <= 1.0 + 2e-3, (prob, method)
+    # saturated P-control is within 1% of the bound on Example 2 (the issue's measured 99.6%)
+    assert rows[("example2-wide", "proportional")]["optimality_ratio"] > 0.99
+    # probabilistic obstacle: P-control goes straight through it, the obstacle-aware ones do not
+    p_row = rows[("disk-probabilistic", "proportional")]
+    assert p_row["unsafe_entry_fraction"] > 0.9
+    assert p_row["unsafe"][0]["occupation"] > p_row["unsafe"][0]["gamma"]
+    for m in ("potential-field", "density-feedback"):
+        assert rows[("disk-probabilistic", m)]["unsafe_entry_fraction"] == 0.0
+        assert rows[("disk-probabilistic", m)]["unsafe"][0]["occupation"] == 0.0
+
+
+@pytest.mark.slow
+def test_rk4_backend_and_registry_extension():
+    calls = []
+
+    @bs.register_method("zero")
+    def _zero(problem, X0, ctx):
+        calls.append(X0.shape)
+        return bs.MethodOutcome(policy=lambda X, t: np.zeros((X.shape[0], 2)))
+
+    try:
+        s = bs.SuiteSettings(**{**FAST, "backend": "rk4"})
+        res = bs.run_suite(["example2-narrow"], ["zero", "proportional"], s)
+    finally:
+        bs.METHODS.pop("zero")
+    assert calls == [(FAST["n_rollouts"], 2)]
+    zero, prop = res.rows
+    # standing still from x0: J = mass E[b(x0)] / lambda exactly (tail included)
+    problem = res.problems["example2-narrow"]
+    X0 = bs.initial_states(problem, FAST["n_rollouts"], 0)
+    expect = problem.initial.mass * np.mean(problem.bases(X0)[:, 0]) / 0.01
+    # trapezoid rule on e^{-lambda t}: relative error (dt lambda)^2 / 12 (eval's quadrature)
+    dt_lam = FAST["control_dt"] * 0.01
+    assert zero["objective_mc"] == pytest.approx(expect, rel=2 * dt_lam**2 / 12)
+    assert prop["objective_mc"] > zero["objective_mc"]
+    assert zero["optimality_ratio"] is None  # no reference requested
+
+
+def test_cli_bench_writes_table_and_figures(tmp_path, capsys):
+    out = tmp_path / "bench"
+    rc = main(["bench", "--problems", "example2-narrow", "--methods", "proportional", "reference",
+               "--rollouts", "8", "--horizon", "60", "--out", str(out), "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "example2-narrow" in text and "proportional" in text and "J/J_ref" in text
+    assert (out / "table.txt").exists() and (out / "results.json").exists()
+    assert (out / "figures" / "example2-narrow.png").stat().st_size > 10_000
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    with pytest.raises(DensnavError, match="unknown method"):
+        bs.run_suite(["example2-wide"], ["nope"], bs.SuiteSettings(**FAST))
+    with pytest.raises(DensnavError, match="no problem file 'nowhere'"):
+        bs.load_problem("nowhere")
+    rc = main(["bench", "--problems", "nowhere", "--out", str(tmp_path), "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere" in err[0]
+    assert main(["bench", "--rollouts", "1", "--out", str(tmp_path)]) == 2
