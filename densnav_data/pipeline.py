@@ -62,6 +62,9 @@ def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:
     return path
 
 
+PIPELINE_METHODS = ("concentrated", "program")
+
+
 @dataclass
 class PipelineResult:
     """What :func:`run_pipeline` produced."""
@@ -87,6 +90,7 @@ def run_pipeline(
     fit_drift: bool = False,
     dictionary: str | None = None,
     solver: str | None = None,
+    method: str = "concentrated",
     n_rollouts: int | None = None,
     horizon: float | None = None,
     control_dt: float | None = None,
@@ -116,6 +120,11 @@ def run_pipeline(
         Synthesis dictionary and solver (default: the problem's ``[synthesis]`` section). A
         problem whose ``[stabilization]`` kind is not ``none`` is synthesised with
         ``synthesis.stabilization.stabilize`` (issue 6) instead of ``synthesize``.
+    method
+        ``"concentrated"`` (default): the program on a multi-resolution RBF dictionary refined on
+        the objective's peaks (:func:`synthesis.concentration.synthesize_concentrated`; about 0.97
+        of the open-loop optimum on Example 2); ``"program"``: the program as printed on
+        ``dictionary`` (legendre:8 for Example 2: about 0.74).
     n_rollouts, horizon, control_dt, seed, reference_rollouts
         Evaluation settings (default: the problem's ``[evaluation]`` section, else 500 / 500 s /
         0.1 s).
@@ -184,12 +193,22 @@ def run_pipeline(
     syn_dict = dictionary or prob.synthesis.get("dictionary")
     syn_solver = solver or prob.synthesis.get("solver", "highs")
     kind = str(prob.stabilization.get("kind", "none"))
-    log(f"[3/4] synthesis ({syn_dict or 'default dictionary'}, {syn_solver}, stabilization "
-        f"{kind})")
+    log(f"[3/4] synthesis ({method if kind == 'none' else 'stabilized'}, "
+        f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
+    if method not in PIPELINE_METHODS:
+        raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
     if kind != "none":  # issue 6's mechanisms (absorbing set, alternating)
         from synthesis.stabilization import save_policy, stabilize
 
         syn = stabilize(prob, operators, syn_dict)
+        controller = syn.controller
+        save_policy(controller, str(run_dir / "controller.npz"))
+    elif method == "concentrated":
+        from synthesis.concentration import synthesize_concentrated
+        from synthesis.stabilization import save_policy
+
+        syn = synthesize_concentrated(prob, operators, solver=syn_solver)
+        syn_dict = syn.controller.dictionary.spec
         controller = syn.controller
         save_policy(controller, str(run_dir / "controller.npz"))
     else:
@@ -220,7 +239,7 @@ def run_pipeline(
     settings = {
         "problem": str(problem_path), "dataset": str(ds_path), "collect": collect,
         "fit_dictionary": fit_dictionary, "fit_drift": fit_drift, "dictionary": syn_dict,
-        "solver": syn_solver, "n_rollouts": n_rollouts, "seed": seed,
+        "solver": syn_solver, "method": method, "n_rollouts": n_rollouts, "seed": seed,
     }
     summary = syn.summary() if hasattr(syn, "summary") else {
         k: getattr(syn, k, None) for k in ("status", "objective_predicted", "n_variables",

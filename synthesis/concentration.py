@@ -203,7 +203,8 @@ def synthesize_concentrated(
         star = G[int(np.argmax(dictionary.eval(G) @ rho))]
         hold = AbsorbingSet(star, finest, float(capture_gain), u_max)
         ctrl = StabilizedController(cdict, rho_b, bar_b, u_max, floor * top, hold,
-                                    float(sol.objective), problem.to_dict())
+                                    float(sol.objective), problem.to_dict(),
+                                    provenance=ctrl.provenance)
     return SynthesisResult(
         status=sol.status, objective_predicted=float(sol.objective), controller=ctrl,
         n_variables=program.lp.n_variables, n_constraints=program.lp.n_constraints,

@@ -185,8 +185,10 @@ class StabilizedController:
     def __init__(self, dictionary: Dictionary, rho: np.ndarray, rho_bar: np.ndarray,
                  u_max: np.ndarray, floor: float, nset: AbsorbingSet | None,
                  objective_predicted: float = float("nan"),
-                 problem: dict[str, Any] | None = None) -> None:
+                 problem: dict[str, Any] | None = None,
+                 provenance: dict[str, Any] | None = None) -> None:
         self.dictionary = dictionary
+        self.provenance = dict(provenance or {})  # synthesis settings (operators, solver, ...)
         self.rho = np.asarray(rho, float)
         self.rho_bar = np.asarray(rho_bar, float)
         self.u_max = np.asarray(u_max, float)
@@ -232,7 +234,8 @@ def save_policy(policy: Any, path: str, overwrite: bool = True) -> Any:
     ``"stabilized_controller"`` (header = the policy description)."""
     from densnav_data.artifact import write_artifact
 
-    header = {"policy": policy.to_dict(), "provenance": provenance()}
+    header = {"policy": policy.to_dict(),
+              "provenance": getattr(policy, "provenance", None) or provenance()}
     return write_artifact(path, POLICY_KIND, header, {"marker": np.zeros(1)},
                           overwrite=overwrite)
 
@@ -253,7 +256,9 @@ def load_policy(path: str) -> Any:
         from synthesis.alternating import PolynomialFeedback
 
         return PolynomialFeedback.from_dict(d)
-    return StabilizedController.from_dict(d)
+    policy = StabilizedController.from_dict(d)
+    policy.provenance = dict(art.header.get("provenance") or {})
+    return policy
 
 
 @dataclass

@@ -14,6 +14,7 @@ examples:
   densnav demo                       # run folder under runs/
   densnav demo --out runs/my-demo
   densnav demo --collect             # collect a fresh dataset first
+  densnav demo --method program      # the program exactly as printed (legendre:8)
   densnav replay runs/my-demo        # open the recording afterwards
 """
 
@@ -31,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="trajectory dataset (default datasets/velocity-robot.zarr)")
     p.add_argument("--collect", action="store_true",
                    help="collect a fresh dataset into the run folder instead")
+    p.add_argument("--method", choices=("concentrated", "program"), default="concentrated",
+                   help="concentrated (default): the program on RBFs refined on the objective's "
+                        "peak (~0.97 of the optimum); program: as printed, legendre:8 (~0.74)")
     p.add_argument("--rollouts", type=int, default=None, help="Monte-Carlo rollouts")
     p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
     p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
@@ -46,8 +50,8 @@ def run(args: argparse.Namespace) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     res = run_pipeline(
         out, problem=args.problem, dataset=args.dataset, collect=args.collect,
-        n_rollouts=args.rollouts, horizon=args.horizon, control_dt=args.control_dt,
-        seed=args.seed, progress=not args.quiet, log=log,
+        method=args.method, n_rollouts=args.rollouts, horizon=args.horizon,
+        control_dt=args.control_dt, seed=args.seed, progress=not args.quiet, log=log,
     )
     print(res.evaluation.table())
     total = sum(res.timings.values())
