@@ -7,6 +7,13 @@ objectives for the open-loop reference bound, plus solve time and status). Defau
 * ``densnav-data``: the convex program on operators fitted from the shipped dataset
   (``datasets/velocity-robot.zarr``; generator EDMD, see :mod:`estimation`);
 * ``densnav-model``: the same program on the analytic generators of the robot;
+* ``densnav-concentrated``: the same data-driven operators, the program on the
+  multi-resolution RBF dictionary of :mod:`estimation.adaptive`
+  (:func:`synthesis.concentration.synthesize_concentrated`);
+* ``densnav-absorbing``: the same data-driven operators, stabilisation mechanism (a) of
+  :mod:`synthesis.stabilization` (absorbing ball + Rantzer multiplier eps = 0.01); 2-D velocity
+  robot with K = 1 single-rate objectives only (by default densnav-absorbing skips problems
+  with unsafe sets and densnav-concentrated K > 1 weights: :data:`RESTRICTED_BY_DEFAULT`);
 * ``proportional``, ``potential-field``, ``density-feedback``: :mod:`synthesis.baselines`;
 * ``reference``: the per-initial-condition open-loop optimum of :mod:`synthesis.reference`.
 
@@ -21,7 +28,6 @@ with provenance, plus one figure per problem with each method's trajectories sid
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import json
 import math
@@ -40,11 +46,18 @@ DEFAULT_DATASET = Path(__file__).resolve().parent.parent / "datasets" / "velocit
 DEFAULT_METHODS = (
     "densnav-data",
     "densnav-model",
+    "densnav-concentrated",
+    "densnav-absorbing",
     "proportional",
     "potential-field",
     "density-feedback",
     "reference",
 )
+# methods restricted by default to the problems where they are fast, unless
+# method_options[m]["all_problems"] is True (`densnav bench --all-problems`); measured:
+# densnav-absorbing takes 37 s to an infeasible program on disk-hard (skips unsafe sets),
+# densnav-concentrated > 90 s on two-targets (skips K > 1 weights; 9-19 s elsewhere)
+RESTRICTED_BY_DEFAULT = ("densnav-absorbing", "densnav-concentrated")
 # columns of the table whose values are wall-clock times (excluded from reproducibility checks)
 TIMING_KEYS = ("solve_seconds", "eval_seconds")
 
@@ -162,27 +175,6 @@ def _analytic_operators(problem: Any):
     return double_integrator(problem.box.n // 2, damping=damping, mass=mass)
 
 
-@contextlib.contextmanager
-def _cheap_diagnosis(synthesize: Callable[..., Any]):
-    """Skip synth's culprit search (it re-solves the program once per constraint group, minutes
-    on the 4-D problem) when ``synthesize`` has no ``diagnose`` keyword yet: the benchmark
-    reports the solver status; ``densnav synthesize`` on the problem names the culprit."""
-    if "diagnose" in inspect.signature(synthesize).parameters:
-        yield
-        return
-    import synthesis.solve as solve_mod
-
-    original = getattr(solve_mod, "diagnose", None)
-    if original is None:
-        yield
-        return
-    solve_mod.diagnose = lambda *a, **k: "not diagnosed by densnav bench (run densnav synthesize)"
-    try:
-        yield
-    finally:
-        solve_mod.diagnose = original
-
-
 def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
                 opts: dict[str, Any] | None = None) -> MethodOutcome:
     from synthesis import synthesize
@@ -190,12 +182,12 @@ def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
     opts = ctx.options(method) if opts is None else dict(opts)
     if ctx.settings.dictionary is not None:
         opts.setdefault("dictionary", ctx.settings.dictionary)
-    if "diagnose" in inspect.signature(synthesize).parameters:
-        opts.setdefault("diagnose", False)  # report the status; `densnav synthesize` diagnoses
+    # report the status only: the culprit search re-solves once per constraint group (minutes on
+    # the 4-D problem); `densnav synthesize` on the problem names the culprit
+    opts.setdefault("diagnose", False)
     t0 = time.perf_counter()
     try:
-        with _cheap_diagnosis(synthesize):
-            res = synthesize(problem, operators, **opts)
+        res = synthesize(problem, operators, **opts)
     except DensnavError as exc:
         return MethodOutcome(status=f"failed: {exc}", solve_seconds=time.perf_counter() - t0)
     seconds = float(getattr(res, "build_seconds", 0.0) or 0.0) + float(
@@ -262,6 +254,107 @@ def _densnav_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutc
     out = _synthesize(problem, ops, ctx, "densnav-data", opts)
     out.info["fit_seconds"] = fit_seconds
     return out
+
+
+def _data_operators(problem: Any, ctx: BenchContext,
+                    opts: dict[str, Any]) -> tuple[Any, str]:
+    """Fitted operators of the shipped dataset for ``problem`` (the densnav-data fit), or
+    ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
+    dataset = opts.pop("dataset", ctx.settings.dataset)
+    if not Path(dataset).exists():
+        return None, f"n/a: dataset {dataset} not found"
+    ops, _, robot = fitted_operators(dataset, ctx)
+    if int(ops.n_dims) != problem.box.n or (robot and robot not in _robot_name(problem)):
+        return None, (f"n/a: dataset robot {robot!r} (n={ops.n_dims}) is not the problem's robot "
+                      f"{_robot_name(problem)!r} (n={problem.box.n})")
+    return ops, "ok"
+
+
+def _one_line(exc: Exception) -> str:
+    text = str(exc).strip().splitlines()
+    line = text[0] if text else ""
+    return line if isinstance(exc, DensnavError) else f"{type(exc).__name__}: {line}"
+
+
+def _stabilized_outcome(res: Any, seconds: float) -> MethodOutcome:
+    return MethodOutcome(
+        policy=res.controller, solve_seconds=seconds,
+        objective_predicted=float(res.objective_predicted),
+        info={"status": str(res.status), "n_variables": int(getattr(res, "n_variables", 0))},
+    )
+
+
+def _skip_slow(problem: Any, opts: dict[str, Any], *, unsafe: bool, higher_order: bool
+               ) -> str | None:
+    """Default restriction of the slower densnav variants (:data:`RESTRICTED_BY_DEFAULT`) to the
+    problems where they are fast; ``method_options[m]["all_problems"] = True`` (``densnav bench
+    --all-problems``) lifts it."""
+    if opts.pop("all_problems", False):
+        return None
+    if unsafe and problem.unsafe:
+        return ("n/a: skipped by default on problems with unsafe sets (slow); "
+                "densnav bench --all-problems runs it")
+    if higher_order and int(problem.max_order) > 1:
+        return (f"n/a: skipped by default on K > 1 weights (K = {problem.max_order}; slow); "
+                "densnav bench --all-problems runs it")
+    return None
+
+
+@register_method("densnav-concentrated")
+def _densnav_concentrated(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+    """Data-driven program on the concentrated multi-resolution RBF dictionary (opt)."""
+    opts = ctx.options("densnav-concentrated")
+    if problem.box.n != 2:
+        return MethodOutcome(status=f"n/a: the concentrated RBF dictionary is built for 2-D "
+                                    f"states (n={problem.box.n})")
+    skip = _skip_slow(problem, opts, unsafe=False, higher_order=True)
+    if skip:  # (fast with obstacles: disk-hard 9 s, u-trap 19 s)
+        return MethodOutcome(status=skip)
+    ops, why = _data_operators(problem, ctx, opts)
+    if ops is None:
+        return MethodOutcome(status=why)
+    from synthesis.concentration import synthesize_concentrated
+
+    t0 = time.perf_counter()
+    try:
+        res = synthesize_concentrated(problem, ops, **opts)
+    except Exception as exc:  # noqa: BLE001 - a failed method is a row, never a crashed suite
+        return MethodOutcome(status=f"failed: {_one_line(exc)}",
+                             solve_seconds=time.perf_counter() - t0)
+    return _stabilized_outcome(res, time.perf_counter() - t0)
+
+
+@register_method("densnav-absorbing")
+def _densnav_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+    """Data-driven stabilising synthesis, mechanism (a) defaults (absorbing ball r = 0.3,
+    Rantzer multiplier eps = 0.01)."""
+    opts = ctx.options("densnav-absorbing")
+    if problem.box.n != 2 or _is_force(problem):
+        return MethodOutcome(status=f"n/a: mechanism (a) needs the 2-D velocity robot "
+                                    f"(robot {_robot_name(problem)!r}, n={problem.box.n})")
+    if int(getattr(problem, "max_order", 1)) != 1:
+        return MethodOutcome(status=f"n/a: mechanism (a) needs K = 1 objective weights "
+                                    f"(K = {problem.max_order})")
+    skip = _skip_slow(problem, opts, unsafe=True, higher_order=False)
+    if skip:
+        return MethodOutcome(status=skip)
+    ops, why = _data_operators(problem, ctx, opts)
+    if ops is None:
+        return MethodOutcome(status=why)
+    from synthesis.stabilization import DEFAULT_DICTIONARY, stabilize, synthesize_absorbing
+
+    t0 = time.perf_counter()
+    try:
+        if (problem.stabilization or {}).get("kind") == "absorbing":
+            res = stabilize(problem, ops, **opts)
+        else:
+            res = synthesize_absorbing(problem, ops, opts.pop("dictionary", DEFAULT_DICTIONARY),
+                                       **opts)
+    except Exception as exc:  # noqa: BLE001 - a failed method is a row, never a crashed suite
+        reason = _one_line(exc)
+        kind = "n/a" if reason.startswith("stabilization (absorbing):") else "failed"
+        return MethodOutcome(status=f"{kind}: {reason}", solve_seconds=time.perf_counter() - t0)
+    return _stabilized_outcome(res, time.perf_counter() - t0)
 
 
 def _baseline_builder(name: str) -> MethodBuilder:

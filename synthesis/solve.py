@@ -153,6 +153,9 @@ def diagnose(program: NavigationProgram, solver: str, status: str) -> str:
             "density for this delta_0; try a richer dictionary or finer quadrature)")
 
 
+_diagnose = diagnose
+
+
 def synthesize(
     problem: NavigationProblem,
     operators: GeneratorOperators,
@@ -171,6 +174,7 @@ def synthesize(
     boundary_flux: str | None = None,
     solver_options: dict[str, Any] | None = None,
     verbose: bool = False,
+    diagnose: bool = True,
 ) -> SynthesisResult:
     """Build and solve the navigation program, and recover the feedback.
 
@@ -193,6 +197,9 @@ def synthesize(
     boundary_flux
         Passed to :func:`synthesis.program.build_program` (``split_bounds`` defaults to True
         for Clarabel, which factors the split form ~5x faster, False otherwise).
+    diagnose
+        On an infeasible/unbounded program, search for the culprit constraint group (re-solves
+        once per group; default True). False raises at once with the status only.
 
     Returns
     -------
@@ -226,8 +233,12 @@ def synthesize(
     sol = solve_program(program, solver, ridge=ridge, verbose=verbose,
                         solver_options=solver_options)
     if sol.status not in OK_STATUSES or sol.z is None:
-        culprit = diagnose(program, solver, sol.status) if (
-            sol.status.startswith(("infeasible", "unbounded"))) else "solver failure"
+        if not sol.status.startswith(("infeasible", "unbounded")):
+            culprit = "solver failure"
+        elif diagnose:
+            culprit = _diagnose(program, solver, sol.status)
+        else:
+            culprit = "not diagnosed (diagnose=False)"
         raise DensnavError(f"synthesis of {problem.name!r} with {dictionary.spec} / {solver}: "
                            f"status {sol.status}; likely cause: {culprit}")
     rho, bar = program.controller_coefficients(sol.z)

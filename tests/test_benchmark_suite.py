@@ -156,3 +156,18 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere" in err[0]
     assert main(["bench", "--rollouts", "1", "--out", str(tmp_path)]) == 2
+
+
+def test_registry_lists_the_new_densnav_methods_and_their_na_rows():
+    new = ("densnav-concentrated", "densnav-absorbing")
+    assert set(new) <= set(bs.METHODS) and set(new) <= set(bs.DEFAULT_METHODS)
+    ctx = bs.BenchContext(bs.SuiteSettings(**FAST))
+    force, hard = bs.load_problem("force-example2"), bs.load_problem("disk-hard")
+    for m in new:  # decided before any fit or solve
+        assert bs.METHODS[m](force, np.zeros((2, 4)), ctx).status.startswith("n/a:")
+    skipped = bs.METHODS["densnav-absorbing"](hard, np.zeros((2, 2)), ctx)
+    assert "skipped by default" in skipped.status
+    two = bs.load_problem("two-targets")
+    assert "K = 1" in bs.METHODS["densnav-absorbing"](two, np.zeros((2, 2)), ctx).status
+    assert "skipped by default" in bs.METHODS["densnav-concentrated"](two, np.zeros((2, 2)),
+                                                                      ctx).status

@@ -152,6 +152,20 @@ def test_infeasible_programs_name_the_culprit():
         synthesize(NavigationProblem.from_dict(d), single_integrator())
 
 
+def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
+    import synthesis.solve as solve_mod
+
+    def no_search(*args, **kwargs):
+        raise AssertionError("diagnose=False must skip the culprit search")
+
+    monkeypatch.setattr(solve_mod, "_diagnose", no_search)
+    d = wide_dict()
+    d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 1e-4,
+                    "name": "wall"}]
+    with pytest.raises(DensnavError, match=r"status infeasible; likely cause: not diagnosed"):
+        synthesize(NavigationProblem.from_dict(d), single_integrator(), diagnose=False)
+
+
 def test_models_and_dictionaries_that_do_not_fit():
     p = NavigationProblem.from_toml(WIDE)
     with pytest.raises(DensnavError, match="state dimension 4 does not fit"):

@@ -28,7 +28,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="suite problem names or problem TOML files (default: the whole suite in "
                         "synthesis/problems/suite)")
     p.add_argument("--methods", nargs="+", metavar="M", default=list(DEFAULT_METHODS),
-                   help=f"methods to run (default: {' '.join(DEFAULT_METHODS)})")
+                   help=f"methods to run (default: {' '.join(DEFAULT_METHODS)}); "
+                        "densnav-concentrated and densnav-absorbing use the shipped dataset's "
+                        "fitted operators (2-D velocity robot, else an n/a row); "
+                        "densnav-absorbing also needs K = 1 weights; by default "
+                        "densnav-absorbing skips problems with unsafe sets and "
+                        "densnav-concentrated skips K > 1 weights (slow there; see "
+                        "--all-problems)")
     p.add_argument("--rollouts", type=int, default=d.n_rollouts,
                    help=f"samples of delta_0 per problem, shared by all methods (default "
                         f"{d.n_rollouts})")
@@ -46,18 +52,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="trajectory dataset for densnav-data (default the shipped "
                         "datasets/velocity-robot.zarr)")
     p.add_argument("--dictionary", default=None,
-                   help="synthesis dictionary spec for both densnav methods (default: each "
-                        "problem's [synthesis] dictionary)")
+                   help="synthesis dictionary spec for densnav-data and densnav-model "
+                        "(default: each problem's [synthesis] dictionary)")
     p.add_argument("--out", default=None,
                    help="output folder (default runs/bench-<UTC time>)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the delta_0 samples")
+    p.add_argument("--all-problems", action="store_true",
+                   help="also run densnav-absorbing on problems with unsafe sets (~40 s each; "
+                        "infeasible on disk-hard) and densnav-concentrated on K > 1 weights "
+                        "(> 90 s on two-targets)")
     p.add_argument("--no-figures", action="store_true", help="skip the per-problem figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from densnav_data.benchmark_suite import SuiteSettings, run_suite, write_suite
+    from densnav_data.benchmark_suite import (
+        RESTRICTED_BY_DEFAULT,
+        SuiteSettings,
+        run_suite,
+        write_suite,
+    )
 
     if args.rollouts < 2:
         raise DensnavError(f"--rollouts must be >= 2 (standard errors), got {args.rollouts}")
@@ -68,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
         n_rollouts=args.rollouts, n_reference=args.reference_rollouts or None, seed=args.seed,
         horizon=args.horizon, control_dt=args.control_dt, backend=args.backend,
         dataset=args.dataset, dictionary=args.dictionary, quiet=args.quiet,
+        method_options={m: {"all_problems": True} for m in RESTRICTED_BY_DEFAULT}
+        if args.all_problems else {},
     )
     out = Path(args.out) if args.out else Path("runs") / time.strftime(
         "bench-%Y%m%dT%H%M%SZ", time.gmtime())
