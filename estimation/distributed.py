@@ -57,13 +57,20 @@ def pin_blas_threads(n: int = 1) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def _one_blas_thread():
+    """Pin the worker's BLAS to one thread for good (no restore on exit).
+
+    Restoring on exit races between the worker's threads: one task's exit would restore the
+    previous limit while another task is inside a GEMM, whose rounding then depends on the
+    schedule (measured: bitwise different fits of the same data). One BLAS thread per worker is
+    the intended state anyway.
+    """
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # env vars set at worker start are then what limits BLAS
         yield
         return
-    with threadpool_limits(1):
-        yield
+    threadpool_limits(1)
+    yield
 
 
 def block_statistics(
