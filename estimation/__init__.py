@@ -6,8 +6,7 @@ The main names are importable from the package; each is loaded on first use (PEP
 
 from __future__ import annotations
 
-from importlib import import_module
-from typing import Any
+from densnav_data.lazy import lazy_exports
 
 _EXPORTS = {
     "Dictionary": "estimation.dictionaries",
@@ -34,13 +33,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'estimation' has no attribute {name!r}")
-    value = getattr(import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports("estimation", globals(), _EXPORTS)
