@@ -51,6 +51,7 @@ DEFAULT_METHODS = (
     "proportional",
     "potential-field",
     "density-feedback",
+    "proportional-barrier",
     "reference",
 )
 # methods restricted by default to the problems where they are fast, unless
@@ -373,6 +374,44 @@ for _name in ("proportional", "potential-field", "density-feedback"):
     register_method(_name)(_baseline_builder(_name))
 
 
+def _hard_velocity_problem(problem: Any) -> bool:
+    """Whether the problem has hard unsafe sets and a velocity robot (the barrier filter's
+    case)."""
+    return (not _is_force(problem)
+            and any(float(r.gamma) == 0.0 for r in (problem.unsafe or [])))
+
+
+def _with_barrier(problem: Any, outcome: MethodOutcome) -> MethodOutcome:
+    """densnav's controllers on problems with hard unsafe sets run behind the control-barrier
+    filter of :mod:`synthesis.safety` (the program guarantees hard safety only at collocation
+    points); the table row says so in ``info["safety_filter"]``."""
+    if outcome.status != "ok" or outcome.policy is None or not _hard_velocity_problem(problem):
+        return outcome
+    from synthesis.safety import BarrierFilter
+
+    filt = BarrierFilter(outcome.policy, problem)
+    outcome.policy = filt
+    outcome.info = {**(outcome.info or {}),
+                    "safety_filter": {k: v for k, v in filt.describe().items() if k != "policy"}}
+    return outcome
+
+
+@register_method("proportional-barrier")
+def _proportional_barrier(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+    """The proportional baseline behind the same barrier filter densnav uses on hard obstacles
+    (so the table separates what the filter does from what the density program does)."""
+    if not _hard_velocity_problem(problem):
+        return MethodOutcome(status="n/a: no hard unsafe set (identical to proportional)")
+    from synthesis.baselines import make_baseline
+    from synthesis.safety import BarrierFilter
+
+    t0 = time.perf_counter()
+    policy = BarrierFilter(make_baseline("proportional", problem,
+                                         **ctx.options("proportional")), problem)
+    return MethodOutcome(policy=policy, solve_seconds=time.perf_counter() - t0,
+                         info=policy.describe())
+
+
 @register_method("reference")
 def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
     """Open-loop optimum per initial state (infinite horizon, like eval's tail-corrected J)."""
@@ -383,6 +422,12 @@ def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome
     kwargs: dict[str, Any] = {"horizon": None, **ctx.options("reference")}
     if _is_force(problem):
         kwargs.setdefault("fields_fn", _analytic_operators(problem).fields)
+    if "start_policies" not in kwargs:  # the reference starts from every baseline's trajectory
+        from synthesis.baselines import make_baseline
+
+        kwargs["start_policies"] = [make_baseline(b, problem, **ctx.options(b))
+                                    for b in ("proportional", "potential-field",
+                                              "density-feedback")]
     try:
         J = np.asarray(reference_objective(problem, X0[:n_ref], **kwargs), dtype=float)
     except DensnavError as exc:
@@ -546,6 +591,8 @@ def run_suite(
         for method in methods:
             bar.set_postfix_str(f"{problem.name}:{method}")
             out = METHODS[method](problem, X0, ctx)
+            if method.startswith("densnav"):
+                out = _with_barrier(problem, out)
             row: dict[str, Any] = {"problem": problem.name, "method": method,
                                    "status": out.status, "solve_seconds": out.solve_seconds,
                                    "objective_predicted": out.objective_predicted,

@@ -430,8 +430,10 @@ def weights_from_problem(problem: Any) -> WeightFn:
     X = np.zeros((len(targets), problem.box.n))
     X[:, : targets.shape[1]] = targets
 
+    B = np.asarray(problem.bases(X), dtype=float)  # the targets are fixed: b_i(c_k) once
+
     def weights(t: float) -> np.ndarray:
-        return np.asarray(problem.objective_density(X, float(t)), dtype=float)
+        return B @ np.asarray(problem.weights(np.asarray(float(t))), dtype=float)[0]
 
     return weights
 

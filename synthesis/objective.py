@@ -222,8 +222,12 @@ class Weight:
         self.s0 = np.asarray(s0, dtype=float).reshape(-1)
         self.e = np.asarray(e, dtype=float).reshape(-1)
         self.spec = spec
-        eig = np.linalg.eigvals(self.F)
+        eig, V = np.linalg.eig(self.F)
         self.eigenvalues = eig
+        # modal form w(t) = Re sum_k a_k exp(mu_k t), computed once (value() is called per
+        # control step by the baselines); None when F is not safely diagonalisable
+        self._modes = ((eig, (self.e @ V) * np.linalg.solve(V, self.s0))
+                       if np.linalg.cond(V) < 1e8 else None)
         if np.max(eig.real) > 1e-12:
             raise DensnavError(
                 f"weight {spec}: grows in time (eigenvalue {eig[np.argmax(eig.real)]:.3g}); "
@@ -290,9 +294,8 @@ class Weight:
         """w(t), vectorised over t."""
         t = np.asarray(t, dtype=float)
         flat = t.reshape(-1)
-        mu, V = np.linalg.eig(self.F)
-        if np.linalg.cond(V) < 1e8:
-            a = (self.e @ V) * np.linalg.solve(V, self.s0)
+        if self._modes is not None:
+            mu, a = self._modes
             vals = np.real(np.exp(np.outer(flat, mu)) @ a)
         else:
             vals = np.array([self.e @ scipy.linalg.expm(self.F * ti) @ self.s0 for ti in flat])

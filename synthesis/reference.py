@@ -33,7 +33,7 @@ obstacles (``gamma == 0``) enter the reference.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +44,7 @@ import scipy.optimize
 from densnav_data.errors import DensnavError
 
 FieldsFn = Callable[[np.ndarray], np.ndarray]
+Policy = Callable[[np.ndarray, float], np.ndarray]
 
 __all__ = ["ReferenceResult", "reference_objective", "closed_form_single_integrator",
            "RelaxationBounds", "relaxation_bounds"]
@@ -327,14 +328,19 @@ class _Transcription:
     n_q: int  # number of Gauss nodes (first n_q rows), then K ends
 
 
-def _time_grid(T: float, span: float, n_fine: int, growth: float) -> np.ndarray:
+def _time_grid(T: float, span: float, n_fine: int, growth: float,
+               h_cap: float = np.inf) -> np.ndarray:
+    """Interval edges: ``n_fine`` equal intervals over 2.5 crossing times, then growing by
+    ``growth`` per interval but never longer than ``h_cap`` (the weights' time scale)."""
     t_fine_end = min(T, 2.5 * span)
-    edges = list(np.linspace(0.0, t_fine_end, n_fine + 1))
-    h = t_fine_end / n_fine
+    n_first = max(n_fine, int(np.ceil(t_fine_end / h_cap)))
+    edges = list(np.linspace(0.0, t_fine_end, n_first + 1))
+    h = t_fine_end / n_first
     while edges[-1] < T * (1 - 1e-12):
-        h *= growth
+        h = min(h * growth, h_cap)
         edges.append(min(T, edges[-1] + h))
-    if T - edges[-2] < 0.25 * (edges[-2] - edges[-3]) and len(edges) > 3:
+    if (len(edges) > 3 and T - edges[-2] < 0.25 * (edges[-2] - edges[-3])
+            and T - edges[-3] <= h_cap):
         edges.pop(-2)
     return np.asarray(edges)
 
@@ -395,6 +401,121 @@ def _objective_and_grad(terms: list[Any], X: np.ndarray, t: np.ndarray, a: np.nd
     aa = np.tile(a, R)
     J = (aa * val).reshape(R, Q).sum(axis=1)
     return J, (aa[:, None] * grad).reshape(R, Q, n)
+
+
+def _interval_cap(terms: list[Any], per_period: int = 24) -> float:
+    """Longest admissible input interval: ``per_period`` intervals per period of the fastest
+    oscillation among the weights (inf for non-oscillating weights). A piecewise-constant
+    input on longer intervals cannot follow a target whose weight swaps (measured: two-targets
+    reference 10.2 per state with 100 s intervals, below the proportional controller's 15.7)."""
+    omega = 0.0
+    for term in terms:
+        eig = getattr(term.weight, "eigenvalues", None)
+        if eig is not None and len(eig):
+            omega = max(omega, float(np.max(np.abs(np.imag(eig)))))
+    return np.inf if omega <= 0 else 2.0 * np.pi / (omega * per_period)
+
+
+def _candidate_points(terms: list[Any], box: Any) -> np.ndarray:
+    """A grid of the box (about 40,000 points at most) plus every basis centre inside it."""
+    per_dim = max(5, min(41, int(40000 ** (1.0 / box.n))))
+    pts = [box.grid(per_dim)]
+    for term in terms:
+        c = _attr(_basis(term), "center", "centre")
+        if c is not None:
+            c = np.asarray(c, dtype=float).ravel()
+            if c.shape[0] == box.n and box.contains(c[None])[0]:
+                pts.append(c[None])
+    return np.vstack(pts)
+
+
+def _instant_peaks(terms: list[Any], box: Any, times: np.ndarray) -> np.ndarray:
+    """(len(times), n): the candidate point maximising ``m(x, t) = sum_i w_i(t) b_i(x)``."""
+    C = _candidate_points(terms, box)
+    Bv = np.stack([np.asarray(_basis(tm)(C), dtype=float) for tm in terms], axis=1)  # (C, I)
+    Wv = np.stack([_weight(tm)(times) for tm in terms], axis=1)  # (T, I)
+    return C[np.argmax(Wv @ Bv.T, axis=1)]
+
+
+def _tracking_policy(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndarray,
+                     edges: np.ndarray, peaks: np.ndarray, gain: float = 5.0
+                     ) -> Policy | None:
+    """Saturated LQR tracking of the per-interval peak (``x' = A x + a + B u``); None when the
+    pair is not stabilisable. For the single integrator it is ``u = sat(gain (c(t) - x))``."""
+    n, m = B.shape
+    try:
+        P = scipy.linalg.solve_continuous_are(A, B, np.eye(n), np.eye(m) / gain**2)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    Kfb = gain**2 * B.T @ P  # R^{-1} B^T P
+    # feedforward holding each peak (least squares where it is not an equilibrium)
+    U_ff = np.linalg.lstsq(B, -(peaks @ A.T + a).T, rcond=None)[0].T  # (K, m)
+
+    def policy(X: np.ndarray, t: float) -> np.ndarray:
+        k = int(np.clip(np.searchsorted(edges, t, side="right") - 1, 0, len(peaks) - 1))
+        return np.clip(U_ff[k] - (X - peaks[k]) @ Kfb.T, -u_max, u_max)
+
+    return policy
+
+
+def _feedback_rollout(policy: Policy, A: np.ndarray, a: np.ndarray, B: np.ndarray,
+                      u_max: np.ndarray, X0: np.ndarray, edges: np.ndarray,
+                      terms: list[Any], admissible: Callable[[np.ndarray], np.ndarray],
+                      dt_max: float = 0.05, dt_late: float = 0.2, t_late: float = np.inf
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run a feedback with a zero-order hold of at most ``dt_max`` (``dt_late`` after
+    ``t_late``; any hold gives an admissible trajectory, the longer one only saves time once the
+    transients are over) in the exact discretisation.
+
+    Returns the piecewise-constant inputs (R, K, m) on the interval grid ``edges`` (each
+    interval's input is the feedback's mean over it: |mean| <= u_max, and for ``x' = B u`` the
+    interval-end states are the feedback's exactly), the objective of the held-input trajectory
+    itself (two Gauss nodes per hold, up to ``edges[-1]``) and whether it stayed admissible.
+    The held-input trajectory is an admissible open-loop trajectory, so its objective is a
+    valid value for the reference.
+    """
+    n, m = B.shape
+    R, K = X0.shape[0], edges.size - 1
+    aug = np.zeros((n + m + 1, n + m + 1))
+    aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m] = A, B, a
+    gauss = 0.5 * (1.0 + np.array([-1.0, 1.0]) / np.sqrt(3.0))
+    cache: dict[float, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+
+    def disc(tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        E = scipy.linalg.expm(aug * tau)
+        return E[:n, :n].T, E[:n, n:n + m].T, E[:n, n + m]
+
+    weights = [_weight(tm) for tm in terms]
+    bases = [_basis(tm) for tm in terms]
+
+    U = np.zeros((R, K, m))
+    J = np.zeros(R)
+    ok = np.asarray(admissible(X0), dtype=bool).copy()
+    x = X0.copy()
+    for k in range(K):
+        h = edges[k + 1] - edges[k]
+        hold = dt_max if edges[k] < t_late else dt_late
+        steps = max(1, int(np.ceil(h / hold - 1e-9)))
+        dt = h / steps
+        key = round(dt, 12)
+        if key not in cache:
+            cache[key] = [disc(dt)] + [disc(f * dt) for f in gauss]
+        (Et, Gt, g), *nodes = cache[key]
+        t_nodes = edges[k] + dt * (np.arange(steps)[:, None] + gauss[None, :])  # (steps, 2)
+        w_nodes = np.stack([w(t_nodes.ravel()).reshape(t_nodes.shape) for w in weights])
+        acc = np.zeros((R, m))
+        for i in range(steps):
+            u = np.clip(np.asarray(policy(x, edges[k] + i * dt), dtype=float).reshape(R, m),
+                        -u_max, u_max)
+            Xn = np.concatenate([x @ En + u @ Gn + gn for En, Gn, gn in nodes])  # (2R, n)
+            for w_i, b in zip(w_nodes, bases, strict=True):
+                vals = np.asarray(b(Xn), dtype=float).reshape(len(nodes), R)
+                J += 0.5 * dt * (w_i[i] @ vals)
+            x = x @ Et + u @ Gt + g
+            ok &= np.asarray(admissible(x), dtype=bool)
+            acc += u
+        U[:, k] = acc / steps
+    return U, J, ok
 
 
 def _peak(terms: list[Any], box: Any, T: float) -> np.ndarray:
@@ -492,7 +613,8 @@ def _visibility_start(X0: np.ndarray, peak: np.ndarray, box: Any, hard: list[Any
 
 def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
                 n_fine: int, growth: float, n_gauss: int, maxiter: int,
-                margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                margin: float, start_policies: Sequence[Policy] = ()
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Best local open-loop optimum per row of X0; returns (values, feasible, U)."""
     box = problem.box
     terms = _terms(problem)
@@ -501,7 +623,7 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
     u_vec = _u_max_vector(problem, m)
     u_max = u_vec if m == n else float(u_vec.min())
     span = float(np.max(box.widths)) / float(u_vec.min())
-    edges = _time_grid(T_end, span, n_fine, growth)
+    edges = _time_grid(T_end, span, n_fine, growth, _interval_cap(terms))
     K = edges.size - 1
     tr = _build_transcription(A, a, B, edges, n_gauss)
     R = X0.shape[0]
@@ -510,9 +632,11 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
     Q = tr.n_q
     pen_w = np.concatenate([tr.a_nodes, np.full(K, tr.a_nodes.mean())])
 
+    S_flat = tr.S.reshape(-1, K * m)  # ((Q + K) n, K m): states and gradients as GEMMs
+    free = (np.einsum("qij,rj->rqi", tr.P, X0) + tr.r[None]).reshape(R, -1)
+
     def states(U: np.ndarray) -> np.ndarray:  # U (R, K m) -> (R, Q + K, n)
-        return (np.einsum("qij,rj->rqi", tr.P, X0) + np.einsum("qik,rk->rqi", tr.S, U)
-                + tr.r[None])
+        return (free + U @ S_flat.T).reshape(R, -1, n)
 
     def violation(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-row penalty sum pen_w * viol^2 and its gradient in X."""
@@ -541,7 +665,7 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
                 pv, gp = violation(X)
                 total += mu * pv.sum()
                 gX += mu * gp
-            gU = np.einsum("rqi,qik->rk", gX, tr.S)
+            gU = gX.reshape(R, -1) @ S_flat
             return float(total), gU.ravel()
 
         res = scipy.optimize.minimize(
@@ -552,8 +676,10 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
         return res.x.reshape(R, K * m)
 
     # starts: straight to the objective's peak; with hard obstacles also the fastest
-    # collision-free polyline through <= 2 via points of a grid (visibility start); the zero
-    # input where no steering start exists (non-single-integrator dynamics)
+    # collision-free polyline through <= 2 via points of a grid (visibility start); for any
+    # linear dynamics the saturated LQR tracking of the instantaneous peak of m(x, t) and every
+    # feedback in start_policies (run on the same interval grid), so the reference is never
+    # below a feedback it was shown; the zero input for dynamics other than x' = u
     peak = _peak(terms, box, T_end)
     si = _is_single_integrator(A, a, B)
     starts = [] if si else [np.zeros((R, K * m))]
@@ -562,24 +688,44 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
         for per_dim in (7, 11) if hard else ():
             W = _visibility_start(X0, peak, box, hard, u_vec, margin + 0.02, per_dim)
             starts.append(_steer_controls(X0, W, edges, u_max).reshape(R, -1))
+    peaks = _instant_peaks(terms, box, 0.5 * (edges[:-1] + edges[1:]))
+    policies = list(start_policies)
+    tracking = _tracking_policy(A, a, B, u_vec, edges, peaks)
+    if tracking is not None:
+        policies.insert(0, tracking)
     mus = [0.0] if not hard and si else [1e1, 1e2, 1e3, 1e4, 1e5]
     best_val = np.full(R, -np.inf)
     best_feas = np.zeros(R, dtype=bool)
     best_U = np.zeros((R, K * m))
+
+    def admissible(X: np.ndarray) -> np.ndarray:
+        ok = box.contains(X, tol=1e-6)
+        for reg in hard:
+            ok &= ~np.asarray(reg.contains(X))
+        return ok
+
+    def keep_better(U: np.ndarray, J: np.ndarray | None = None,
+                    ok: np.ndarray | None = None) -> None:
+        if J is None or ok is None:
+            X = states(U)
+            J, _ = _objective_and_grad(terms, X[:, :Q], tr.t_nodes, tr.a_nodes)
+            ok = admissible(X.reshape(-1, n)).reshape(R, -1).all(1)
+        better = (ok & ~best_feas) | ((ok == best_feas) & (J > best_val))
+        best_val[:] = np.where(better, J, best_val)
+        best_feas[:] = np.where(better, ok, best_feas)
+        best_U[better] = U[better]
+
+    for policy in policies:
+        U_fb, J_fb, ok_fb = _feedback_rollout(policy, A, a, B, u_vec, X0, edges, terms,
+                                              admissible, t_late=4.0 * span)
+        keep_better(U_fb.reshape(R, -1), J_fb, ok_fb)  # the held-input trajectory itself
+        starts.append(U_fb.reshape(R, -1))
     for U0 in starts:
+        keep_better(U0)  # a start may already beat the local optimum reached from it
         U = U0
         for mu in mus:
             U = solve(U, mu * max(1.0, span))
-        X = states(U)
-        J, _ = _objective_and_grad(terms, X[:, :Q], tr.t_nodes, tr.a_nodes)
-        flat = X.reshape(-1, n)
-        ok = box.contains(flat, tol=1e-6).reshape(R, -1).all(1)
-        for reg in hard:
-            ok &= ~np.asarray(reg.contains(flat)).reshape(R, -1).any(1)
-        better = (ok & ~best_feas) | ((ok == best_feas) & (J > best_val))
-        best_val = np.where(better, J, best_val)
-        best_feas = np.where(better, ok, best_feas)
-        best_U[better] = U[better]
+        keep_better(U)
     return best_val, best_feas, best_U.reshape(R, K, m)
 
 
@@ -598,6 +744,7 @@ def reference_objective(
     n_gauss: int = 3,
     maxiter: int = 200,
     margin: float = 0.01,
+    start_policies: Sequence[Policy] = (),
     return_info: bool = False,
 ) -> np.ndarray | ReferenceResult:
     """Open-loop optimum of the problem's objective from each row of ``X0``.
@@ -623,6 +770,11 @@ def reference_objective(
         Transcription settings: intervals in the fine initial phase (2.5 box-crossing times),
         growth factor of the later intervals, Gauss nodes per interval, L-BFGS-B iterations
         per penalty stage, clearance kept from hard obstacles.
+    start_policies
+        Feedbacks ``policy(X, t) -> U`` whose trajectories (on the transcription's interval
+        grid, inputs averaged per interval) seed the optimiser besides the built-in starts
+        (peak steering, obstacle detours, saturated LQR tracking of the instantaneous peak).
+        The reference is then at least the best of them up to the interval discretisation.
     return_info
         Return a :class:`ReferenceResult` instead of the bare values.
 
@@ -687,7 +839,7 @@ def reference_objective(
                                "obstacle on the straight path; the closed form does not apply")
         T_end = T if np.isfinite(T) else _infinite_end([_weight(tm) for tm in terms])
         v, ok, _ = _transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
-                               maxiter, margin)
+                               maxiter, margin, start_policies)
         values[todo] = v
         feas[todo] = ok
     if not return_info:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -132,3 +134,54 @@ def test_relaxation_bounds_bracket_the_single_feedback_optimum() -> None:
     ref = reference_objective(p, X0[:20]) * p.initial.mass  # transcription (two centres)
     sub = mc.per_rollout[:20]
     assert ref.mean() >= sub.mean() - 3 * sub.std(ddof=1) / np.sqrt(20)
+
+
+def _rk4_objective(problem: NavigationProblem, fields, policy, X0: np.ndarray, T: float,
+                   dt: float = 0.01) -> np.ndarray:
+    """Per-state objective of a feedback by RK4 (trapezoid in time), independent of the
+    transcription."""
+    from synthesis.rollout import integrate_rk4
+
+    n_steps = int(round(T / dt))
+    X = integrate_rk4(fields, policy, X0, dt, n_steps)
+    t = np.arange(n_steps + 1) * dt
+    m = np.zeros(X.shape[:2])
+    for term in problem.terms:
+        m += term.weight.value(t)[None, :] * term.basis(X.reshape(-1, X.shape[2])).reshape(
+            X.shape[:2])
+    return 0.5 * dt * (m[:, :-1] + m[:, 1:]).sum(axis=1)
+
+
+SUITE = Path(__file__).resolve().parents[1] / "synthesis" / "problems" / "suite"
+
+
+@pytest.mark.parametrize("name, horizon, dt", [("two-targets", 400.0, 0.025),
+                                               ("force-example2", 1500.0, 0.05)])
+def test_reference_is_not_below_the_proportional_feedback(name: str, horizon: float,
+                                                          dt: float) -> None:
+    """A feedback is one admissible open-loop input per state, so the reference must not fall
+    below it. Regression: with 100 s input intervals the two-target reference (10.2 per state)
+    could not follow the swapping weights and sat 35 % below sat(5 (c(t) - x)) (15.7); on the
+    force robot the zero start left it at the initial state (15.5 vs 98.6). The tolerance is
+    the tail beyond the RK4 horizon (< 1e-6 relative), RK4's error and the zero-order hold of
+    0.05 s the reference runs feedbacks with (measured: the reference is above, by 0.1-0.2 %)."""
+    from estimation.operators import double_integrator, single_integrator
+    from synthesis.baselines import make_baseline
+
+    p = NavigationProblem.from_toml(SUITE / f"{name}.toml")
+    X0 = p.initial.sample(np.random.default_rng(0), 3)
+    ops = double_integrator(2, damping=1.0) if p.box.n == 4 else single_integrator(2)
+    J_p = _rk4_objective(p, ops.fields, make_baseline("proportional", p), X0, horizon, dt)
+    J_ref = reference_objective(p, X0, fields_fn=ops.fields)
+    assert np.all(J_ref >= J_p * (1 - 2e-3)), (J_ref, J_p)
+
+
+def test_interval_cap_resolves_the_fastest_weight() -> None:
+    from synthesis.reference import _interval_cap, _time_grid
+
+    p = NavigationProblem.from_toml(SUITE / "two-targets.toml")
+    cap = _interval_cap(p.terms)
+    assert cap == pytest.approx(2 * np.pi / (0.2 * 24), rel=1e-12)
+    edges = _time_grid(500.0, 2.0, 30, 1.4, cap)
+    assert np.diff(edges).max() <= cap * (1 + 1e-12) and edges[-1] == pytest.approx(500.0)
+    assert _interval_cap(_example2().terms) == np.inf
