@@ -227,7 +227,7 @@ def _integral_of_weight(w: Callable, t0: np.ndarray, t1: float) -> np.ndarray:
     raise DensnavError("reference: the objective weights do not decay; pass a finite horizon")
 
 
-def _infinite_end(weights: list[Callable], rel: float = 1e-10) -> float:
+def _infinite_end(weights: list[Callable], rel: float = 1e-8) -> float:
     """A time after which every weight's remaining integral is below ``rel`` of its total."""
     ends = []
     for w in weights:
@@ -715,11 +715,18 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
         best_feas[:] = np.where(better, ok, best_feas)
         best_U[better] = U[better]
 
+    # feedback starts: each held-input trajectory is itself a value; the optimiser refines
+    # only the best of them (the others cost a full penalty continuation each for nothing)
+    best_fb, best_fb_score = None, -np.inf
     for policy in policies:
         U_fb, J_fb, ok_fb = _feedback_rollout(policy, A, a, B, u_vec, X0, edges, terms,
                                               admissible, t_late=4.0 * span)
-        keep_better(U_fb.reshape(R, -1), J_fb, ok_fb)  # the held-input trajectory itself
-        starts.append(U_fb.reshape(R, -1))
+        keep_better(U_fb.reshape(R, -1), J_fb, ok_fb)
+        score = float(np.mean(np.where(ok_fb, J_fb, -np.inf)))
+        if best_fb is None or score > best_fb_score:
+            best_fb, best_fb_score = U_fb.reshape(R, -1), score
+    if best_fb is not None:
+        starts.append(best_fb)
     for U0 in starts:
         keep_better(U0)  # a start may already beat the local optimum reached from it
         U = U0

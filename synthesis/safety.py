@@ -33,7 +33,8 @@ __all__ = ["BarrierFilter", "project_box_halfspaces"]
 
 
 def project_box_halfspaces(U: np.ndarray, u_max: np.ndarray, normals: np.ndarray,
-                           offsets: np.ndarray, iterations: int = 60) -> np.ndarray:
+                           offsets: np.ndarray, iterations: int = 60,
+                           tol: float = 1e-10) -> np.ndarray:
     """Rows of ``U`` projected onto ``{|u| <= u_max} ∩ {normals[:, k] . u >= offsets[:, k]}``.
 
     Parameters
@@ -42,14 +43,16 @@ def project_box_halfspaces(U: np.ndarray, u_max: np.ndarray, normals: np.ndarray
     u_max : (m,) componentwise bound.
     normals : (N, K, m) half-space normals per row (a zero normal with offset <= 0 is void).
     offsets : (N, K) right-hand sides.
-    iterations : Dykstra sweeps (the sets are a box and K half-spaces: a few dozen suffice
-        for the filter's purpose, the final box projection keeps |u| <= u_max exactly).
+    iterations : at most this many Dykstra sweeps (the sets are a box and K half-spaces: a
+        few dozen suffice for the filter's purpose, the final box projection keeps
+        |u| <= u_max exactly); the sweeps stop early once no iterate moves by more than ``tol``.
     """
     X = U.copy()
     K = normals.shape[1]
     incr = [np.zeros_like(X) for _ in range(K + 1)]
     nn = np.einsum("nkm,nkm->nk", normals, normals)
     for _ in range(iterations):
+        X_prev = X
         Y = X + incr[0]
         P = np.clip(Y, -u_max, u_max)
         incr[0] = Y - P
@@ -61,6 +64,8 @@ def project_box_halfspaces(U: np.ndarray, u_max: np.ndarray, normals: np.ndarray
             P = Y + np.maximum(step, 0.0)[:, None] * normals[:, k]
             incr[k + 1] = Y - P
             X = P
+        if np.max(np.abs(X - X_prev), initial=0.0) <= tol:
+            break
     return np.clip(X, -u_max, u_max)
 
 
