@@ -27,6 +27,14 @@ SOLVERS = ("highs", "clarabel", "osqp")
 DEFAULT_DICTIONARY = "legendre:8"
 DEFAULT_FLOOR = 1e-3
 OK_STATUSES = ("optimal", "optimal_inaccurate")
+# "auto" tries the cutting path only above this many inequality nonzeros: below it the full
+# solve takes < 0.3 s (legendre:8 on example2-wide: 1.0e5 nonzeros, HiGHS 0.26 s) and the
+# predictor's ~0.2 s would not pay back (legendre:13: 5.3e5, full 2.0 s, cutting 0.45 s)
+AUTO_CUTTING_NNZ = 200_000
+# the dense IPM predictor may spend at most this fraction of the expected full solve
+PREDICTOR_BUDGET = 0.5
+# relative primal / dual residual and duality gap under which the dense IPM's point is accepted
+CERT_TOL = 1e-8
 
 
 @dataclass
@@ -39,6 +47,13 @@ class Solution:
     compile_seconds: float
     solve_seconds: float
     solver: str
+    method: str = "full"
+    rounds: int = 1
+    working_rows: int | None = None
+    max_violation: float | None = None
+    predictor_iterations: int | None = None
+    predictor_status: str | None = None
+    certificate: str | None = None
 
 
 @dataclass
@@ -75,22 +90,18 @@ class SynthesisResult:
         }
 
 
-def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: float = 1e-6,
-                  drop: set[str] | None = None, verbose: bool = False,
-                  solver_options: dict[str, Any] | None = None) -> Solution:
-    """Solve the assembled program with cvxpy (one variable vector, sparse constraints)."""
+def _solve_matrices(mats: dict[str, Any], solver: str, *, ridge: float, verbose: bool,
+                    solver_options: dict[str, Any] | None) -> Solution:
+    """One cvxpy solve of ``max c.z`` on the given matrices (``A_eq``/``A_ub`` may be None)."""
     import cvxpy as cp
 
-    solver = solver.lower()
-    if solver not in SOLVERS:
-        raise DensnavError(f"solver {solver!r} is not one of {list(SOLVERS)}")
     t0 = time.perf_counter()
-    mats = program.lp.matrices(drop)
-    z = cp.Variable(program.lp.n_variables)
+    n = mats["c"].shape[0]
+    z = cp.Variable(n)
     cons = []
-    if mats["A_eq"] is not None:
+    if mats["A_eq"] is not None and mats["A_eq"].shape[0]:
         cons.append(mats["A_eq"] @ z == mats["b_eq"])
-    if mats["A_ub"] is not None:
+    if mats["A_ub"] is not None and mats["A_ub"].shape[0]:
         cons.append(mats["A_ub"] @ z <= mats["b_ub"])
     c = mats["c"]
     if solver == "osqp":
@@ -122,12 +133,164 @@ def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: f
     return Solution(status, zval, obj, (t1 - t0) + max(0.0, wall - inner), wall, solver)
 
 
+def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str, *,
+                   drop: set[str] | None, verbose: bool, solver_options: dict[str, Any] | None,
+                   feas_tol: float, max_rounds: int, trust_stalled: bool,
+                   accept_ipm: bool = True) -> Solution | str:
+    """Predictor + constraint generation (:mod:`synthesis.cutting`); the reason if
+    inconclusive."""
+    from synthesis.cutting import (
+        DenseRowBlocks,
+        certify,
+        certify_ray,
+        dense_ipm,
+        predicted_rows,
+        violated_rows,
+    )
+
+    t0 = time.perf_counter()
+    if mats["A_ub"] is None or mats["A_ub"].shape[0] == 0:
+        return "no inequality rows"
+    rows = DenseRowBlocks.from_program(program.lp, drop)
+    A_eq = mats["A_eq"].toarray() if mats["A_eq"] is not None else None
+    # the predictor fails fast (stall / divergence within a few iterations, or this budget:
+    # a fraction of the expected full solve, ~1.2e-8 s x nonzeros x columns measured with
+    # HiGHS ipm on legendre:13, 2 s)
+    budget = PREDICTOR_BUDGET * 1.2e-8 * mats["A_ub"].nnz * mats["c"].shape[0]
+    pred = dense_ipm(mats["c"], A_eq, mats["b_eq"], rows, budget=budget)
+    cert = None
+    if pred.status == "optimal":
+        cert = certify(mats, pred.x, pred.lam_ub, pred.y_eq, tol=CERT_TOL)
+        if cert.ok and accept_ipm:
+            # the dense IPM's own point, optimal for the full LP by its verified certificate
+            sol = Solution("optimal", pred.x, float(mats["c"] @ pred.x), 0.0,
+                           time.perf_counter() - t0, solver, method="dense-ipm (verified)",
+                           rounds=0, working_rows=rows.n_rows, max_violation=cert.primal,
+                           predictor_iterations=pred.iterations, predictor_status=pred.status)
+            sol.certificate = cert.describe()
+            return sol
+    if pred.status == "unbounded" and accept_ipm:
+        ok, why = certify_ray(mats, pred.ray)
+        if ok:  # the full LP is unbounded: an improving ray, verified on its matrices
+            sol = Solution("unbounded", None, None, 0.0, time.perf_counter() - t0, solver,
+                           method="dense-ipm (verified ray)", rounds=0,
+                           predictor_iterations=pred.iterations, predictor_status=pred.status)
+            sol.certificate = why
+            return sol
+    if pred.status in ("numerical", "unbounded") or (pred.status != "optimal"
+                                                     and not trust_stalled):
+        # measured: a stalled prediction (thin feasible sets: legendre:8, RBFs) ranks the rows
+        # poorly and the working LPs grow to 40-100 % of the rows; the full solve is faster
+        return f"predictor {pred.status} after {pred.iterations} iterations"
+    n_free = mats["c"].shape[0] - (0 if A_eq is None else A_eq.shape[0])
+    factor = 1.5
+    working = predicted_rows(rows, pred, n_free, factor=factor)
+    compile_s = 0.0
+    sub_opts = dict(solver_options or {})
+    if solver == "highs":  # small working LPs: dual simplex (exact vertex, no crossover)
+        sub_opts["highs_options"] = {"solver": "simplex",
+                                     **sub_opts.get("highs_options", {})}
+        if sub_opts["highs_options"].get("solver") == "ipm":
+            sub_opts["highs_options"]["solver"] = "simplex"
+    for rnd in range(1, max_rounds + 1):
+        sub = dict(mats, A_ub=mats["A_ub"][working], b_ub=mats["b_ub"][working])
+        sol = _solve_matrices(sub, solver, ridge=0.0, verbose=verbose, solver_options=sub_opts)
+        compile_s += sol.compile_seconds
+        if (sol.status.startswith(("unbounded", "solver_error"))
+                and working.size < rows.n_rows):
+            # too few rows to bound the objective: take more of the predictor's ranking
+            factor *= 2.0
+            working = np.union1d(working, predicted_rows(rows, pred, n_free, factor=factor))
+            continue
+        if sol.status not in OK_STATUSES or sol.z is None:
+            return (f"working LP ({working.size} rows, round {rnd}) {sol.status}, predictor "
+                    f"{pred.status}")
+        bad, worst = violated_rows(rows, sol.z, working, feas_tol)
+        if bad.size == 0 and worst > 10.0 * feas_tol and working.size < rows.n_rows:
+            # the solver left its own working rows violated (measured: Clarabel,
+            # optimal_inaccurate, on a near-square working set): take more of the ranking
+            factor *= 2.0
+            working = np.union1d(working, predicted_rows(rows, pred, n_free, factor=factor))
+            continue
+        if bad.size == 0:
+            sol.compile_seconds, sol.solve_seconds = compile_s, time.perf_counter() - t0
+            sol.method, sol.rounds, sol.working_rows = "cutting", rnd, int(working.size)
+            sol.max_violation = worst
+            sol.predictor_iterations = pred.iterations
+            sol.predictor_status = pred.status
+            return sol
+        working = np.union1d(working, bad)
+    return f"still violated rows after {max_rounds} rounds"
+
+
+def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: float = 1e-6,
+                  drop: set[str] | None = None, verbose: bool = False,
+                  solver_options: dict[str, Any] | None = None, method: str = "auto",
+                  feas_tol: float = 1e-7, max_rounds: int = 20) -> Solution:
+    """Solve the assembled program with cvxpy (one variable vector, sparse constraints).
+
+    Parameters
+    ----------
+    method
+        ``"auto"`` (default, LP solvers on programs with at least ``AUTO_CUTTING_NNZ``
+        inequality nonzeros): the dense interior-point method of :mod:`synthesis.cutting` on
+        the full LP; its point is returned when its certificate holds on the full-grid
+        matrices (relative primal residual, dual residual and duality gap <= ``CERT_TOL``;
+        ``Solution.method`` "dense-ipm (verified)", status "optimal", the residuals in
+        ``Solution.certificate``), and an improving recession direction verified the same way
+        returns status "unbounded" (method "dense-ipm (verified ray)"). A converged but
+        unverified IPM goes on to constraint generation (below); an IPM that stalls fails
+        fast (measured: 8-10 iterations, ~3 % of the full solve on thin feasible sets) and
+        the full solve answers. ``"cutting"``: constraint generation always (the IPM only
+        predicts the active grid rows, the solver solves the LP on those rows, and every
+        full-grid row violated by more than ``feas_tol`` is added until none is; the result
+        is optimal for the full-grid LP). ``"full"``: one solve with every row (osqp's QP
+        always). Inconclusive fast paths fall back to the full solve, so statuses and
+        infeasibility hints are the solver's; ``Solution.method`` says which path answered.
+    feas_tol
+        Largest violation of a full-grid row (relative to its largest coefficient) accepted at
+        the returned point on the cutting path.
+    """
+    solver = solver.lower()
+    if solver not in SOLVERS:
+        raise DensnavError(f"solver {solver!r} is not one of {list(SOLVERS)}")
+    if method not in ("auto", "cutting", "full"):
+        raise DensnavError(f"method must be 'auto', 'cutting' or 'full', got {method!r}")
+    if method == "auto" and solver == "osqp":
+        method = "full"
+    t0 = time.perf_counter()
+    mats = program.lp.matrices(drop)
+    build = time.perf_counter() - t0
+    if method == "auto" and (mats["A_ub"] is None or mats["A_ub"].nnz < AUTO_CUTTING_NNZ):
+        method = "full"
+    if method in ("auto", "cutting") and solver != "osqp":
+        sol = _solve_cutting(program, mats, solver, drop=drop, verbose=verbose,
+                             solver_options=solver_options, feas_tol=feas_tol,
+                             max_rounds=max_rounds, trust_stalled=method == "cutting",
+                             accept_ipm=method == "auto")
+        if isinstance(sol, Solution):
+            sol.compile_seconds += build
+            return sol
+        reason = sol
+        fallback = time.perf_counter() - t0 - build
+    else:
+        fallback, reason = 0.0, ""
+    sol = _solve_matrices(mats, solver, ridge=ridge, verbose=verbose,
+                          solver_options=solver_options)
+    sol.compile_seconds += build
+    sol.solve_seconds += fallback
+    sol.method = "full" if method == "full" else f"full (cutting path inconclusive: {reason})"
+    return sol
+
+
 def diagnose(program: NavigationProgram, solver: str, status: str) -> str:
     """Name the constraint group most likely responsible for an infeasible/unbounded program."""
     prob = program.problem
     if status.startswith("unbounded"):
         return ("the objective is unbounded: the dictionary cannot pin the density's mass "
-                "(include the constant function, or use an orthonormalised dictionary)")
+                "(include the constant function, or use an orthonormalised dictionary), or "
+                "the grid is too coarse for its degree and rho can oscillate between grid "
+                "points (measured: legendre:27 on the default 49 x 49 grid; a finer grid may help)")
     for reg in prob.unsafe:
         inside = reg.quadrature(prob.box)
         mass_in = float(inside.integrate(prob.initial.pdf(inside.points))) if inside.points.size \
@@ -175,6 +338,7 @@ def synthesize(
     solver_options: dict[str, Any] | None = None,
     verbose: bool = False,
     diagnose: bool = True,
+    method: str = "auto",
 ) -> SynthesisResult:
     """Build and solve the navigation program, and recover the feedback.
 
@@ -197,6 +361,9 @@ def synthesize(
     boundary_flux
         Passed to :func:`synthesis.program.build_program` (``split_bounds`` defaults to True
         for Clarabel, which factors the split form ~5x faster, False otherwise).
+    method
+        Solve path, passed to :func:`solve_program` (``"auto"``: the exact constraint-generation
+        fast path when it applies, else one full solve).
     diagnose
         On an infeasible/unbounded program, search for the culprit constraint group (re-solves
         once per group; default True). False raises at once with the status only.
@@ -231,7 +398,7 @@ def synthesize(
                             else split_bounds,
                             boundary_flux=boundary_flux or cfg.get("boundary_flux", "outflow"))
     sol = solve_program(program, solver, ridge=ridge, verbose=verbose,
-                        solver_options=solver_options)
+                        solver_options=solver_options, method=method)
     if sol.status not in OK_STATUSES or sol.z is None:
         if not sol.status.startswith(("infeasible", "unbounded")):
             culprit = "solver failure"
@@ -257,6 +424,8 @@ def synthesize(
         "min_rho_over_max_on_grid": float(np.min(rho_grid) / top),
         "operators": getattr(operators, "name", type(operators).__name__),
         "densities": [b.name for b in program.densities],
+        "solve_method": sol.method, "solve_rounds": sol.rounds,
+        "working_rows": sol.working_rows, "solve_certificate": sol.certificate,
     }
     settings = {"solver": solver, "dictionary": dictionary.spec, "floor_relative": rel_floor,
                 "grid": int(program.grid.shape[0]), "ridge": ridge if solver == "osqp" else None,

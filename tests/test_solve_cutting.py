@@ -1,0 +1,205 @@
+"""The constraint-generation fast path (synthesis.cutting) is exact for the full-grid LP."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import synthesis.cutting as cutting
+from estimation.dictionaries import make_dictionary
+from estimation.operators import single_integrator
+from synthesis import NavigationProblem
+from synthesis.cutting import DenseRowBlocks, certify, dense_ipm
+from synthesis.program import build_program
+from synthesis.solve import solve_program
+
+PROBLEM = Path(__file__).resolve().parents[1] / "synthesis" / "problems" / "example2-wide.toml"
+# HiGHS's primal/dual feasibility tolerance is 1e-7 on its scaled model; the objective of two
+# solves of the same LP (different row sets, same optimum) agrees to ~tol x |J|
+OBJ_RTOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def problem() -> NavigationProblem:
+    return NavigationProblem.from_toml(PROBLEM)
+
+
+def _program(problem, spec, **kw):
+    return build_program(problem, single_integrator(), make_dictionary(spec, problem.box), **kw)
+
+
+def _assert_full_feasible(program, z, feas_tol):
+    """Every full-grid row holds at z (relative to the row's largest coefficient)."""
+    mats = program.lp.matrices()
+    A, b = mats["A_ub"], mats["b_ub"]
+    scale = abs(A).max(axis=1).toarray().ravel()
+    assert np.max((A @ z - b) / scale) <= 10 * feas_tol
+    E, e = mats["A_eq"], mats["b_eq"]
+    escale = abs(E).max(axis=1).toarray().ravel()
+    assert np.max(np.abs(E @ z - e) / escale) <= 1e-6
+
+
+@pytest.mark.parametrize("spec", ["legendre:8", "legendre:13"])
+def test_cutting_matches_full_grid_lp(problem, spec):
+    prog = _program(problem, spec)
+    full = solve_program(prog, "highs", method="full")
+    cut = solve_program(prog, "highs", method="cutting")
+    assert full.status == cut.status == "optimal"
+    assert cut.method == "cutting"
+    assert cut.working_rows < prog.lp.matrices()["A_ub"].shape[0]
+    assert cut.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+    _assert_full_feasible(prog, cut.z, 1e-7)
+
+
+def test_cutting_loop_recovers_from_a_bad_working_set(problem, monkeypatch):
+    """Start from almost no grid rows: the loop must add the violated ones until the optimum of
+    the full-grid LP is reached (a loop that stopped early, or checked only the working rows,
+    returns a larger objective or a point violating full-grid rows)."""
+    prog = _program(problem, "legendre:8")
+    full = solve_program(prog, "highs", method="full")
+
+    def few_rows(rows, pred, n_free, *, ratio=1e-2, factor=1.5):
+        keep = np.zeros(rows.n_rows, dtype=bool)
+        keep[:: max(1, rows.n_rows // int(factor * n_free))] = True
+        return np.flatnonzero(keep)
+
+    monkeypatch.setattr(cutting, "predicted_rows", few_rows)
+    cut = solve_program(prog, "highs", method="cutting")
+    assert cut.method == "cutting"
+    assert cut.rounds > 1  # rows were generated
+    assert cut.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+    _assert_full_feasible(prog, cut.z, 1e-7)
+
+
+def test_cutting_with_clarabel_split_bounds(problem):
+    prog = _program(problem, "legendre:13", split_bounds=True)
+    full = solve_program(prog, "highs", method="full")
+    cut = solve_program(prog, "clarabel", method="cutting")
+    assert cut.method == "cutting"
+    # Clarabel's interior point stops at a relative gap of 1e-8 with feasibility 1e-8
+    assert cut.objective == pytest.approx(full.objective, rel=1e-5)
+    _assert_full_feasible(prog, cut.z, 1e-7)
+
+
+def test_auto_reports_the_path(problem):
+    """Small programs take the full solve; on legendre:13 (5e5 nonzeros) the dense IPM
+    converges and its point is accepted on its certificate. Either way the status and the
+    answering path are reported, and the optimum is the full-grid LP's."""
+    small = solve_program(_program(problem, "legendre:8"), "highs")
+    assert small.status == "optimal" and small.method == "full"
+    prog = _program(problem, "legendre:13")
+    big = solve_program(prog, "highs")
+    assert big.status == "optimal" and big.method == "dense-ipm (verified)"
+    assert big.certificate is not None and "primal" in big.certificate
+    full = solve_program(prog, "highs", method="full")
+    assert big.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+    _assert_full_feasible(prog, big.z, 1e-8)
+
+
+def test_certificate_accepts_the_optimum_and_rejects_wrong_points(problem):
+    """certify() is independent of the IPM: it passes the verified optimum, and fails a point
+    moved off the feasible set, multipliers that are no longer dual feasible, and a feasible
+    but suboptimal point (duality gap)."""
+    from synthesis.program import LinearProgram
+
+    prog = _program(problem, "legendre:13")
+    mats = prog.lp.matrices()
+    rows = DenseRowBlocks.from_program(prog.lp)
+    res = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows)
+    assert res.status == "optimal"
+    assert certify(mats, res.x, res.lam_ub, res.y_eq).ok
+    # primal: step against the most binding row (its own direction), 1e-6 of |x|
+    A = mats["A_ub"]
+    i = int(np.argmax(res.lam_ub))
+    a = A[i].toarray().ravel()
+    bad_x = res.x + 1e-6 * np.abs(res.x).max() * a / np.linalg.norm(a)
+    cert = certify(mats, bad_x, res.lam_ub, res.y_eq)
+    assert not cert.ok and cert.primal > cert.tol
+    # dual: doubling one large multiplier breaks A^T lam + A_eq^T y = c
+    lam = res.lam_ub.copy()
+    lam[i] *= 2.0
+    cert = certify(mats, res.x, lam, res.y_eq)
+    assert not cert.ok and cert.dual > cert.tol
+    # gap: max x0 + x1 s.t. x0 + x1 + x2 = 1, x >= 0, x0 <= 0.3 at the feasible (0.3, 0.6, 0.1)
+    # (objective 0.9) with the optimum's multipliers (dual objective 1)
+    lp = LinearProgram()
+    lp.add_variables("x", 3)
+    lp.add_rows("ub", "positivity", {"x": -np.eye(3)}, np.zeros(3))
+    lp.set_objective("x", np.array([1.0, 1.0, 0.0]))
+    small = lp.matrices()
+    small["A_eq"], small["b_eq"] = sp.csr_matrix(np.ones((1, 3))), np.ones(1)
+    lam_opt = np.array([0.0, 0.0, 1.0])  # c = A_ub^T lam + A_eq^T y with y = 1
+    assert certify(small, np.array([0.5, 0.5, 0.0]), lam_opt, np.ones(1)).ok
+    cert = certify(small, np.array([0.3, 0.6, 0.1]), lam_opt, np.ones(1))
+    assert not cert.ok and cert.gap > cert.tol
+    assert max(cert.primal, cert.dual) <= 1e-15  # feasible, dual feasible: only the gap fails
+
+
+def test_predictor_fails_fast_on_a_thin_feasible_set(problem):
+    """RBF D = 101 (largest uniform slack 0.003 of the rows): the predictor either converges
+    or gives up within a few iterations, and auto then returns the full solve's optimum."""
+    prog = _program(problem, "ortho:rbf:grid=10,width=0.25")
+    mats = prog.lp.matrices()
+    rows = DenseRowBlocks.from_program(prog.lp)
+    res = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows)
+    assert res.status == "optimal" or res.iterations <= 15
+    auto = solve_program(prog, "highs")
+    full = solve_program(prog, "highs", method="full")
+    assert auto.status == full.status == "optimal"
+    assert auto.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+
+
+def test_dense_rows_match_the_sparse_matrices(problem):
+    prog = _program(problem, "legendre:6")
+    mats = prog.lp.matrices()
+    rows = DenseRowBlocks.from_program(prog.lp)
+    A = sp.diags(1.0 / rows.norms) @ mats["A_ub"]
+    rng = np.random.default_rng(0)
+    x, y, w = rng.normal(size=A.shape[1]), rng.normal(size=A.shape[0]), rng.random(A.shape[0])
+    np.testing.assert_allclose(rows.matvec(x), A @ x, atol=1e-12)
+    np.testing.assert_allclose(rows.rmatvec(y), A.T @ y, atol=1e-10)
+    np.testing.assert_allclose(rows.gram(w), (A.T @ sp.diags(w) @ A).toarray(), atol=1e-9)
+    np.testing.assert_allclose(rows.b, mats["b_ub"] / rows.norms)
+
+
+def test_dense_ipm_small_lp():
+    """max x0 + x1 s.t. x0 + x1 + x2 = 1, -x <= 0, x0 <= 0.3: optimum 1 at x2 = 0."""
+    from synthesis.program import LinearProgram
+
+    lp = LinearProgram()
+    lp.add_variables("x", 3)
+    lp.add_rows("ub", "positivity", {"x": -np.eye(3)}, np.zeros(3))
+    lp.add_rows("ub", "cap", {"x": np.array([[1.0, 0, 0]])}, [0.3])
+    rows = DenseRowBlocks.from_program(lp)
+    res = dense_ipm(np.array([1.0, 1.0, 0.0]), np.ones((1, 3)), np.ones(1), rows, tol=1e-10)
+    assert res.status == "optimal"
+    assert res.x[0] + res.x[1] == pytest.approx(1.0, abs=1e-8)
+    assert res.x[2] == pytest.approx(0.0, abs=1e-8)
+    assert res.x[0] <= 0.3 + 1e-8
+
+
+def test_dense_ipm_detects_an_unbounded_lp():
+    """max x0 + x1 s.t. x0 + x1 - x2 = 0, x >= 0, x0 - x1 <= 1: unbounded along (1, 1, 2);
+    the IPM returns a ray that certify_ray accepts on the full matrices, and certify_ray
+    rejects a direction that breaks a row or does not improve the objective."""
+    from synthesis.cutting import certify_ray
+    from synthesis.program import LinearProgram
+
+    lp = LinearProgram()
+    lp.add_variables("x", 3)
+    lp.add_rows("ub", "positivity", {"x": -np.eye(3)}, np.zeros(3))
+    lp.add_rows("ub", "cap", {"x": np.array([[1.0, -1.0, 0.0]])}, [1.0])
+    lp.set_objective("x", np.array([1.0, 1.0, 0.0]))
+    mats = lp.matrices()
+    mats["A_eq"], mats["b_eq"] = sp.csr_matrix(np.array([[1.0, 1.0, -1.0]])), np.zeros(1)
+    rows = DenseRowBlocks.from_program(lp)
+    res = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows)
+    assert res.status == "unbounded"
+    ok, why = certify_ray(mats, res.ray)
+    assert ok, why
+    assert not certify_ray(mats, np.array([1.0, -1.0, 0.0]))[0]  # breaks x1 >= 0
+    assert not certify_ray(mats, np.array([2.0, 0.0, 2.0]))[0]  # breaks x0 - x1 <= 1
+    assert not certify_ray(mats, np.array([0.0, 0.0, 0.0]))[0]
