@@ -8,6 +8,10 @@ Every dictionary has the same small interface (rows of samples everywhere):
 * ``spec``: a short string that :func:`make_dictionary` parses back, and ``to_dict()`` for
   artifacts (exact, also for RBFs with given centres).
 
+Dictionaries whose functions are products of 1-D polynomials also implement
+:class:`ProductDictionary` (``indices`` and ``univariate_tables``); the exact moment engine of
+:mod:`estimation.statistics` uses only that interface.
+
 Kinds: total-degree Legendre polynomials scaled to the box and normalised (``legendre:8``,
 the default; Gram matrix = identity), raw monomials (``monomial:8``), Gaussian RBFs with a
 constant function (``rbf:grid=10,width=0.25``), and an orthonormalised wrapper of any of them
@@ -48,6 +52,23 @@ class Dictionary(Protocol):
     def grad(self, X: np.ndarray) -> np.ndarray: ...
 
     def to_dict(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class ProductDictionary(Protocol):
+    """Optional interface: ``psi_i(x) = prod_k f_{k, a_ik}(x_k)`` with 1-D polynomials.
+
+    ``indices`` (D, n) holds the multi-indices ``a_i``; ``f_{k, a}`` is a polynomial of degree
+    at most ``a`` in ``x_k``. ``univariate_tables(X)`` returns the values and x-derivatives of
+    the 1-D factors, each (N, n, K) with ``K > indices.max()``. Products of such dictionaries
+    are polynomials of total degree <= twice the largest ``indices.sum(axis=1)``, which is
+    what the moment engine of :mod:`estimation.statistics` exploits.
+    """
+
+    box: Box
+    indices: np.ndarray
+
+    def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def total_degree_indices(n: int, degree: int) -> np.ndarray:
@@ -100,7 +121,7 @@ class _PolynomialDictionary:
     def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """1-D factor values and x-derivatives, each (N, n, degree + 1).
 
-        ``psi_a(x) = prod_k V[:, k, a_k]``: the product structure fast moment engines exploit.
+        ``psi_a(x) = prod_k V[:, k, a_k]`` (the :class:`ProductDictionary` interface).
         """
         raise NotImplementedError
 

@@ -15,30 +15,35 @@ Two accumulation engines compute the same numbers:
 
 * ``"direct"``: evaluate Psi and grad Psi on the chunk and form the products with BLAS
   (any dictionary). Cost ~ 7.5 N D^2 multiply-adds for m = 2.
-* ``"moments"``: for the polynomial dictionaries (``legendre:d``, ``monomial:d``) every product
-  ``psi_i psi_k`` and ``(d_l psi_i) psi_k`` is a polynomial of degree <= 2d, so all the sums above
-  are linear maps of the weighted moments ``sum_k c_k phi(x_k)`` of ONE degree-2d basis phi
-  (the same family), with the 12 weight vectors ``c in {w_a w_b, xdot_l w_a}``. The linearisation
-  coefficients are exact (1-D tensors, by Gauss quadrature for Legendre, integer shifts for
-  monomials). Cost ~ N D_2d (m+1)(m+2)/2 + n (m+1), i.e. ~N 1.8e3 instead of ~N 1.5e4 for
-  ``legendre:8`` in 2-D. This is what makes the fit as cheap as evaluating the dictionary and one
-  GEMM ``Psi^T Psi`` (tests/benchmarks/bench_fit.py).
+* ``"moments"``: for product-polynomial dictionaries (the
+  :class:`~estimation.dictionaries.ProductDictionary` interface: ``legendre:d``, ``monomial:d``)
+  every product ``psi_i psi_k`` and ``(d_l psi_i) psi_k`` is a polynomial of total degree
+  <= 2d, so all the sums above are linear maps of the weighted moments ``sum_k c_k phi(x_k)``
+  of ONE basis phi of the degree-2d polynomials: products of Chebyshev polynomials of the
+  second kind U_l in the box coordinates over the total-degree triangle, R = C(2d + n, n)
+  functions (153 for d = 8 in 2-D). The weights are ``c in {w_a w_b (a <= b), xdot_l w_a}``
+  (12 for n = m = 2). The 1-D linearisation coefficients come from the dictionary's own
+  ``univariate_tables`` by interpolation at 2d + 1 nodes (exact for degree <= 2d). Cost per
+  sample: nw R multiply-adds in small GEMMs (1836 for ``legendre:8``), R - 4d - 1 broadcast
+  products and 2 n (2d - 1) recurrence operations, instead of ~1.5e4 multiply-adds of the
+  direct engine; memory is a few MB of preallocated buffers.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from estimation.dictionaries import (
-    Dictionary,
-    LegendreDictionary,
-    MonomialDictionary,
-)
+from estimation.dictionaries import Dictionary, ProductDictionary
 
 _MOMENT_TENSOR_LIMIT = 5e7  # max entries of the moment contraction; above it use "direct"
+_BUFFER_BYTES = 6 * 2**20  # product rows (R x samples, float64) formed at once ...
+_MIN_ROWS = 4096  # ... but at least this many samples (measured best for d = 8 and 16)
+_SMALL_GEMM = 10**6  # M N K up to which OpenBLAS uses its small-matrix GEMM (measured)
+_GEMM_ROWS = 160  # product rows per GEMM call (with the K-slice: a small-matrix GEMM)
 
 
 @dataclass
@@ -128,153 +133,312 @@ def input_weights(U: np.ndarray) -> np.ndarray:
 
 
 class _MomentEngine:
-    """Exact moment-based accumulation for Legendre / monomial total-degree dictionaries."""
+    """Exact moment-based accumulation for :class:`ProductDictionary` dictionaries.
 
-    def __init__(self, dictionary: LegendreDictionary | MonomialDictionary, n_inputs: int) -> None:
+    Moment basis: the total-degree-2d products ``phi_l(x) = prod_k U_{l_k}(s_k)`` of Chebyshev
+    polynomials of the second kind in the box coordinates ``s = 2 (x - lo) / w - 1`` (the
+    degree-2d triangle, not the full (2d + 1)^n grid); ``U_{l+1} = 2 s U_l - U_{l-1}`` costs two
+    operations per degree. The 1-D linearisation coefficients of ``f_a f_b``, ``f_a' f_b`` and
+    ``f_a`` in that basis come from the dictionary's own ``univariate_tables``, interpolated at
+    2d + 1 Gauss-Legendre nodes (exact for degree <= 2d), so the engine knows nothing about the
+    family. Measured rounding error of G against an extended-precision reference: 1e-15 to
+    1e-14 relative (the direct engine: ~3e-16); a Gauss-projection linearisation or Legendre
+    moments were 3-10x worse.
+
+    Per block of samples, all in preallocated buffers: the 1-D tables by the three-term
+    recurrence, written straight into the product buffer (n <= 2); the weights (rows, nw); the
+    remaining product rows by at most 2d + 1 broadcast products per dimension; then
+    ``mom += Phi C`` by GEMMs over K-slices sized for OpenBLAS's small-matrix kernels.
+    """
+
+    def __init__(self, dictionary: ProductDictionary, n_inputs: int, block_rows: int) -> None:
         self.dictionary = dictionary
-        self.n = dictionary.n_dims
+        idx = np.asarray(dictionary.indices, dtype=np.int64)
+        self.indices = idx
+        self.n = idx.shape[1]
         self.m = n_inputs
-        d = dictionary.degree
-        self.L = 2 * d + 1
-        self.big = type(dictionary)(dictionary.box, 2 * d)
-        self.T, self.Td = self._tensors()
-        self._vander: str | None = None
-        self._norms: list[np.ndarray] = []
-        self._check_vander()
+        self.degree = int(idx.sum(axis=1).max())
+        self.L = 2 * self.degree + 1
+        box = dictionary.box
+        self._scale = 4.0 / box.widths  # 2 s = scale x + shift, s in [-1, 1] on the box
+        self._shift = -4.0 * box.lo_array / box.widths - 2.0
         m1 = n_inputs + 1
         self.pairs = [(a, b) for a in range(m1) for b in range(a, m1)]
-
-    def _tensors(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Per-dimension (d+1, d+1, 2d+1) coefficients of phi_a phi_b and phi_a' phi_b."""
-        d, L = self.dictionary.degree, self.L
-        T, Td = [], []
-        if isinstance(self.dictionary, MonomialDictionary):
-            t = np.zeros((d + 1, d + 1, L))
-            td = np.zeros((d + 1, d + 1, L))
-            for a in range(d + 1):
-                for b in range(d + 1):
-                    t[a, b, a + b] = 1.0
-                    if a >= 1:
-                        td[a, b, a + b - 1] = float(a)
-            return [t] * self.n, [td] * self.n
-        # Legendre: orthonormal on each interval, coefficients are integrals (exact Gauss rule:
-        # integrand degree <= 4d, so 2d + 1 nodes suffice).
-        q = 2 * d + 2
-        s, w = np.polynomial.legendre.leggauss(q)
-        box = self.dictionary.box
-        Xn = np.empty((q, self.n))
-        W = np.empty((q, self.n))
-        for k in range(self.n):
-            half = 0.5 * (box.hi[k] - box.lo[k])
-            Xn[:, k] = half * s + 0.5 * (box.hi[k] + box.lo[k])
-            W[:, k] = half * w
-        V, dV = self.big.univariate_tables(Xn)  # (q, n, L): orthonormal 1-D families
-        for k in range(self.n):
-            v, dv, wk = V[:, k, :], dV[:, k, :], W[:, k]
-            T.append(np.einsum("q,qa,qb,ql->abl", wk, v[:, : d + 1], v[:, : d + 1], v))
-            Td.append(np.einsum("q,qa,qb,ql->abl", wk, dv[:, : d + 1], v[:, : d + 1], v))
-        return T, Td
-
-    @staticmethod
-    def fits(dictionary: Dictionary, n_inputs: int) -> bool:
-        if type(dictionary) not in (LegendreDictionary, MonomialDictionary):
-            return False
-        d, n = dictionary.degree, dictionary.n_dims
-        nw = (n_inputs + 1) * (n_inputs + 2) // 2 + n * (n_inputs + 1)
-        if nw * float(d + 1) ** (2 * n) * (2 * d + 1) > _MOMENT_TENSOR_LIMIT:
-            return False
-        # multiply-adds per sample: moments nw (2d+1)^n against ~ (m+1)^2 D^2 / 2 + (m+1) D^2
-        D = dictionary.n_features
-        m1 = n_inputs + 1
-        return nw * float(2 * d + 1) ** n < (m1 * m1 / 2 + m1) * D * D
-
-    def _contract(self, full: np.ndarray, tensors: list[np.ndarray]) -> np.ndarray:
-        """(nw, L, .., L) moments -> (nw, D, D) sums of products, with per-dimension tensors."""
-        R = full
-        for t in tensors:
-            R = np.tensordot(R, t, axes=([1], [2]))  # consumes the next l axis, appends (a, b)
-        idx = self.dictionary.indices
-        sel = []
-        for k in range(self.n):
-            sel += [idx[:, k][:, None], idx[:, k][None, :]]
-        return R[(slice(None),) + tuple(sel)]
+        self.T, self.Td, self.E = self._linearization()
+        self.tri, self._keep, self._levels = _product_plan(self.n, self.degree)
+        Rf = self.tri.shape[0]
+        # one sample block: tables, weights and all product rows live in preallocated buffers
+        self.rows = int(min(block_rows, max(_MIN_ROWS, _BUFFER_BYTES // (8 * Rf))))
+        B = self.rows
+        self._buf = np.empty((Rf, B))  # the product rows phi (sample-fast), order of self.tri
+        self._w = np.empty((B, self.n_weights))  # weights, sample-major (see add_moments)
+        n, L = self.n, self.L
+        if n <= 2:  # the tables are rows of the product buffer itself
+            self._tab = self._buf[: n * L].reshape(n, L, B)
+        else:
+            self._tab = np.empty((n, L, B))
+        self._lv = [np.empty((lv.rows, B)) for lv in self._levels[:-1]]
+        self._lv_graded = [np.empty((lv.rows, B)) for lv in self._levels[:-2]]
+        gemm_rows = min(Rf, _GEMM_ROWS)
+        self._k_slice = max(_SMALL_GEMM // (gemm_rows * self.n_weights), 64)
 
     @property
     def n_weights(self) -> int:
         return len(self.pairs) + self.n * (self.m + 1)
 
-    def moments(self, X: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """Weighted tensor moments ``sum_k C[k, w] prod_i phi_{l_i}(x_k,i)``: (nw, L, .., L).
+    @property
+    def n_moments(self) -> int:
+        """Rows of the moment accumulator (R, plus one duplicate of phi_0 for n >= 2)."""
+        return self.tri.shape[0]
 
-        Built from the 1-D tables only (never the D_2d products): a Khatri-Rao product of the
-        weights with the first n - 1 tables, then one GEMM with the last table.
-        """
-        tables = [np.ascontiguousarray(self._table(X, k)) for k in range(self.n)]
-        width = C.shape[1] * self.L ** (self.n - 1)
-        sub = max(128, int(2**18 // width))  # Khatri-Rao block stays in cache for its GEMM
-        mom = np.zeros((width, self.L))
-        for s in range(0, X.shape[0], sub):
-            A = C[s:s + sub]
-            rows = A.shape[0]
-            for k in range(self.n - 1):
-                A = (A[:, :, None] * tables[k][s:s + sub, None, :]).reshape(rows, -1)
-            mom += A.T @ tables[self.n - 1][s:s + sub]
-        return mom.reshape((C.shape[1],) + (self.L,) * self.n)
+    @staticmethod
+    def applies(dictionary: Dictionary, n_inputs: int) -> bool:
+        """Whether the engine can run: a product dictionary of moderate size."""
+        if not isinstance(dictionary, ProductDictionary):
+            return False
+        idx = np.asarray(dictionary.indices)
+        n, d = idx.shape[1], int(idx.sum(axis=1).max())
+        m1 = n_inputs + 1
+        nw = m1 * (m1 + 1) // 2 + n * m1
+        size = nw * float(np.prod((idx.max(axis=0) + 1.0) ** 2)) * (2 * d + 1)
+        return size <= _MOMENT_TENSOR_LIMIT
 
-    def _table(self, X: np.ndarray, k: int) -> np.ndarray:
-        """1-D table (N, L) of the degree-2d family in coordinate k.
+    @staticmethod
+    def pays_off(dictionary: Dictionary, n_inputs: int) -> bool:
+        """Whether it is cheaper than the direct engine (multiply-adds per sample: the GEMM
+        nw R plus the products R, against the direct GEMMs)."""
+        idx = np.asarray(dictionary.indices)
+        n, D, d = idx.shape[1], idx.shape[0], int(idx.sum(axis=1).max())
+        m1 = n_inputs + 1
+        nw = m1 * (m1 + 1) // 2 + n * m1
+        R = math.comb(2 * d + n, n)
+        return (nw + 1) * R < (m1 * m1 / 2 + m1) * D * D
 
-        numpy's Vandermonde builders (contiguous recurrence, values only) with the dictionary's
-        own scaling; checked against the dictionary's ``univariate_tables`` at construction.
-        """
-        if self._vander is None:
-            return self.big.univariate_tables(X)[0][:, k, :]
-        lo, w = self.dictionary.box.lo[k], self.dictionary.box.widths[k]
-        if self._vander == "legendre":
-            return np.polynomial.legendre.legvander(2.0 * (X[:, k] - lo) / w - 1.0, self.L - 1) * (
-                self._norms[k]
-            )
-        return np.polynomial.polynomial.polyvander(X[:, k], self.L - 1)
-
-    def _check_vander(self) -> None:
-        """Use the fast tables only if they reproduce the dictionary's tables exactly."""
+    def _linearization(self) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Per dimension: coefficients (a, b, l) of f_a f_b, f_a' f_b; (a, l) of f_a in U_l."""
+        L, n = self.L, self.n
+        s = np.polynomial.legendre.leggauss(L)[0]  # L interpolation nodes in (-1, 1)
         box = self.dictionary.box
-        kind = "legendre" if isinstance(self.dictionary, LegendreDictionary) else "monomial"
-        self._vander = kind
-        self._norms = [np.sqrt((2 * np.arange(self.L) + 1) / box.widths[k]) for k in range(self.n)]
-        probe = box.lo_array + np.linspace(0.05, 0.95, 7)[:, None] * box.widths
-        ref = self.big.univariate_tables(probe)[0]
-        fast = np.stack([self._table(probe, k) for k in range(self.n)], axis=1)
-        if not np.allclose(fast, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max()):
-            self._vander = None
+        Xn = box.lo_array + 0.5 * (s[:, None] + 1.0) * box.widths  # (L, n) nodes
+        V, dV = self.dictionary.univariate_tables(Xn)
+        # coefficients c of a degree <= 2d polynomial p in U_0..U_{2d}: c @ U(nodes) = p(nodes)
+        C = np.linalg.inv(_chebyshev_u_rows(s, L))  # c = p(nodes) @ C
+        T, Td, E = [], [], []
+        for k in range(n):
+            dk = int(self.indices[:, k].max())
+            v, dv = V[:, k, : dk + 1], dV[:, k, : dk + 1]
+            a = np.arange(dk + 1)
+            l_ = np.arange(L)
+            deg = a[:, None, None] + a[None, :, None]  # degree of f_a f_b
+            t = np.einsum("qa,qb,ql->abl", v, v, C)
+            td = np.einsum("qa,qb,ql->abl", dv, v, C)
+            t[l_[None, None, :] > deg] = 0.0  # exact zeros (rounding otherwise)
+            td[l_[None, None, :] > deg - 1] = 0.0
+            e = v.T @ C
+            e[l_[None, :] > a[:, None]] = 0.0
+            T.append(t)
+            Td.append(td)
+            E.append(e)
+        return T, Td, E
+
+    # -- per block ---------------------------------------------------------------------------
+    def add_moments(self, mom: np.ndarray, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray) -> None:
+        """``mom (Rf, nw) += sum_k phi(x_k) C[k]^T`` over all rows, in equal sample blocks.
+
+        Layout: product rows (Rf, rows) are sample-fast (cheap broadcast products), weights
+        (rows, nw) sample-major, so each GEMM is ``(rows_P x K) @ (K x nw)``; it runs over
+        K-slices small enough for OpenBLAS's unpacked small-matrix kernels (measured 1.3x
+        faster than one large GEMM of this shape).
+        """
+        N = X.shape[0]
+        if N == 0:
+            return
+        step = -(-N // -(-N // self.rows))
+        for s in range(0, N, step):
+            sl = slice(s, min(s + step, N))
+            r = sl.stop - sl.start
+            self._tables(X[sl])
+            self._weights(U[sl], Xdot[sl])
+            self._products(r)
+            for k0 in range(0, r, self._k_slice):
+                k1 = min(k0 + self._k_slice, r)
+                c = self._w[k0:k1]
+                for r0 in range(0, self._buf.shape[0], _GEMM_ROWS):
+                    r1 = min(r0 + _GEMM_ROWS, self._buf.shape[0])
+                    mom[r0:r1] += self._buf[r0:r1, k0:k1] @ c
+
+    def _tables(self, X: np.ndarray) -> None:
+        """Tables U_l(s_k) into ``self._tab[k, l, :rows]`` (all k at once, two ops per l)."""
+        r = X.shape[0]
+        t = self._tab[:, :, :r]
+        t[:, 0] = 1.0
+        if self.L == 1:
+            return
+        np.multiply(X.T, self._scale[:, None], out=t[:, 1])
+        t[:, 1] += self._shift[:, None]
+        for l in range(1, self.L - 1):  # U_{l+1} = 2 s U_l - U_{l-1}, with U_1 = 2 s
+            np.multiply(t[:, 1], t[:, l], out=t[:, l + 1])
+            t[:, l + 1] -= t[:, l - 1]
+
+    def _weights(self, U: np.ndarray, Xdot: np.ndarray) -> None:
+        """Weights into ``self._w[:rows]``: pairs w_a w_b, then xdot_l w_a (l-major)."""
+        r = U.shape[0]
+        c = self._w[:r]
+        for p, (a, b) in enumerate(self.pairs):
+            if b == 0:
+                c[:, p] = 1.0
+            elif a == 0:
+                c[:, p] = U[:, b - 1]
+            else:
+                np.multiply(U[:, a - 1], U[:, b - 1], out=c[:, p])
+        m1, nG = self.m + 1, len(self.pairs)
+        for l in range(self.n):
+            c[:, nG + l * m1] = Xdot[:, l]
+            for a in range(1, m1):
+                np.multiply(Xdot[:, l], U[:, a - 1], out=c[:, nG + l * m1 + a])
+
+    def _products(self, r: int) -> None:
+        """Fill ``self._buf[:, :r]`` with the moment-basis rows (order of ``self.tri``)."""
+        if self.n == 1:
+            return  # the buffer is the 1-D table
+        prev = self._tab[0, :, :r]
+        last = len(self._levels) - 1
+        for j, lv in enumerate(self._levels):
+            t = self._tab[j + 1, :, :r]
+            out = (self._buf if j == last else self._lv[j])[:, :r]
+            for src, cnt, width, dst in lv.blocks:
+                np.multiply(prev[src:src + cnt, None, :], t[None, lv.first:lv.first + width, :],
+                            out=out[dst:dst + cnt * width].reshape(cnt, width, r))
+            if j < last:  # graded order for the next level; the last one lands in the buffer
+                graded = self._buf[: lv.rows] if j == last - 1 else self._lv_graded[j]
+                np.take(out[: lv.rows], lv.perm, axis=0, out=graded[:, :r])
+                prev = graded[:, :r]
+        if self.n >= 3:  # the last table sits behind the previous products
+            Rp = self._levels[-2].rows
+            self._buf[Rp:Rp + self.L, :r] = self._tab[-1, :, :r]
+
+    # -- assembly ----------------------------------------------------------------------------
+    def input_moments(self, mom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``sum u`` (m,) and ``sum u u^T`` (m, m): the weights w_a w_b against phi_0 = 1."""
+        m = self.m
+        su, suu = np.zeros(m), np.zeros((m, m))
+        for p, (a, b) in enumerate(self.pairs):  # row 0 of the moments is phi_0
+            if a == 0 and b > 0:
+                su[b - 1] = mom[0, p]
+            elif a > 0:
+                suu[a - 1, b - 1] = suu[b - 1, a - 1] = mom[0, p]
+        return su, suu
+
+    def _full(self, mom: np.ndarray) -> np.ndarray:
+        full = np.zeros((mom.shape[1],) + (self.L,) * self.n)
+        full[(slice(None),) + tuple(self.tri[self._keep].T)] = mom[self._keep].T
+        return full
+
+    def _contract(self, full: np.ndarray, tensors: list[np.ndarray]) -> np.ndarray:
+        """(w, L, .., L) moments -> (w, D, D) sums of products, with per-dimension tensors."""
+        R = full
+        for t in tensors:
+            R = np.tensordot(R, t, axes=([1], [2]))  # consumes the next l axis, appends (a, b)
+        sel = []
+        for k in range(self.n):
+            sel += [self.indices[:, k][:, None], self.indices[:, k][None, :]]
+        return R[(slice(None),) + tuple(sel)]
 
     def statistics(self, mom: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Assemble G, H, Hx from summed moments (weights ordered as in :meth:`weights`)."""
-        D, n, m1 = self.dictionary.n_features, self.n, self.m + 1
+        """Assemble G, H, Hx from summed moments (nw, R)."""
+        D, n, m1 = self.indices.shape[0], self.n, self.m + 1
         P = D * m1
         nG = len(self.pairs)
-        blocks = self._contract(mom[:nG], self.T)
+        full = self._full(mom)
+        blocks = self._contract(full[:nG], self.T)
         G = np.empty((P, P))
         for p, (a, b) in enumerate(self.pairs):
             G[a * D:(a + 1) * D, b * D:(b + 1) * D] = blocks[p]
             G[b * D:(b + 1) * D, a * D:(a + 1) * D] = blocks[p].T
         H = np.zeros((D, P))
-        mom_H = mom[nG:]
+        full_H = full[nG:]
         for l in range(n):
             tens = [self.Td[k] if k == l else self.T[k] for k in range(n)]
-            hb = self._contract(mom_H[l * m1:(l + 1) * m1], tens)  # (m1, D, D)
+            hb = self._contract(full_H[l * m1:(l + 1) * m1], tens)  # (m1, D, D)
             for a in range(m1):
                 H[:, a * D:(a + 1) * D] += hb[a]
-        idx = self.dictionary.indices
-        Hx = mom_H[(slice(None),) + tuple(idx.T)].reshape(n, P)
+        R = full_H
+        for e in self.E:
+            R = np.tensordot(R, e, axes=([1], [1]))  # consumes l_k, appends a_k
+        Hx = R[(slice(None),) + tuple(self.indices.T)].reshape(n, P)
         return G, H, Hx
 
-    def weights(self, U: np.ndarray, Xdot: np.ndarray) -> np.ndarray:
-        """Weight columns (N, nw): pairs w_a w_b (for G), then xdot_l w_a, l-major (H, Hx)."""
-        W = input_weights(U)
-        CG = np.stack([W[:, a] * W[:, b] for a, b in self.pairs], axis=1)
-        CH = (Xdot[:, :, None] * W[:, None, :]).reshape(U.shape[0], -1)
-        return np.hstack([CG, CH])
+
+def _chebyshev_u_rows(s: np.ndarray, L: int) -> np.ndarray:
+    """Chebyshev polynomials of the second kind: row l holds U_l at the points s, (L, len(s))."""
+    U = np.empty((L, s.size))
+    U[0] = 1.0
+    if L > 1:
+        U[1] = 2.0 * s
+    for l in range(1, L - 1):
+        U[l + 1] = 2.0 * s * U[l] - U[l - 1]
+    return U
+
+
+@dataclass(frozen=True)
+class _Level:
+    """One dimension j >= 2 of the product recursion, from the previous rows ``prev`` (graded).
+
+    ``out[dst + i * width + b] = prev[src + i] * T_j[first + b]`` for each block
+    ``(src, cnt, width, dst)``; ``rows`` counts them, ``perm`` reorders them graded for the
+    next level. The last level writes behind ``[prev, T_j]`` in the product buffer and leaves
+    out the factors equal to one (``b = 0``: ``prev`` itself; ``prev = 1``: ``T_j``).
+    """
+
+    rows: int
+    first: int
+    blocks: tuple[tuple[int, int, int, int], ...]  # (src, cnt, width, dst)
+    perm: np.ndarray | None
+
+
+def _product_plan(n: int, degree: int) -> tuple[np.ndarray, np.ndarray, list[_Level]]:
+    """Rows of the product buffer and the recursion that fills them (see :class:`_Level`).
+
+    Returns the multi-indices (Rf, n) of the buffer rows (total degree <= 2 degree), the rows
+    to keep (for n >= 2 the row ``T_n[0]`` duplicates the constant), and the levels. Buffer
+    order for n >= 2: ``[prev (graded products of dims 1..n-1), T_n[0..2d], formed]``. Rows of
+    the previous level are grouped by total degree g, so each group multiplies the first
+    ``2 degree - g + 1`` rows of the next table in one broadcast.
+    """
+    top = 2 * degree
+    idx = np.arange(top + 1)[:, None]  # level 1: the 1-D table itself
+    levels: list[_Level] = []
+    keep = np.arange(top + 1)
+    for j in range(1, n):
+        last = j == n - 1
+        first = 1 if last else 0
+        g = idx.sum(axis=1)
+        blocks, parts = [], []
+        dst = idx.shape[0] + top + 1 if last else 0
+        start = dst
+        for gv in range(1 if last else 0, top + 1):
+            rows = np.flatnonzero(g == gv)
+            width = top - gv + 1 - first
+            if rows.size == 0 or width == 0:
+                continue
+            src, cnt = int(rows[0]), rows.size
+            blocks.append((src, cnt, width, dst))
+            new = np.repeat(idx[rows], width, axis=0)
+            parts.append(np.hstack([new, np.tile(np.arange(first, first + width), cnt)[:, None]]))
+            dst += cnt * width
+        formed = np.vstack(parts) if parts else np.zeros((0, j + 1), dtype=np.int64)
+        if last:
+            Rp = idx.shape[0]
+            table = np.hstack([np.zeros((top + 1, j), dtype=np.int64),
+                               np.arange(top + 1)[:, None]])
+            idx = np.vstack([np.hstack([idx, np.zeros((Rp, 1), dtype=np.int64)]), table, formed])
+            keep = np.delete(np.arange(idx.shape[0]), Rp)  # T_n[0] = prev[0] = 1
+            levels.append(_Level(dst - start, first, tuple(blocks), None))
+        else:
+            perm = np.argsort(formed.sum(axis=1), kind="stable")
+            idx = formed[perm]
+            levels.append(_Level(formed.shape[0], first, tuple(blocks), perm))
+    return idx, keep, levels
 
 
 class StatisticsAccumulator:
@@ -287,8 +451,8 @@ class StatisticsAccumulator:
     n_inputs
         m.
     method
-        ``"auto"`` (moments for polynomial dictionaries when small enough, else direct),
-        ``"moments"`` or ``"direct"``.
+        ``"auto"`` (moments for :class:`~estimation.dictionaries.ProductDictionary` dictionaries
+        when cheaper, else direct), ``"moments"`` or ``"direct"``.
     block_rows
         Rows processed at once inside :meth:`update` (bounds the working memory).
     """
@@ -301,40 +465,46 @@ class StatisticsAccumulator:
         self.dictionary = dictionary
         self.n_inputs = int(n_inputs)
         self.block_rows = int(block_rows)
-        usable = _MomentEngine.fits(dictionary, n_inputs)
+        usable = _MomentEngine.applies(dictionary, n_inputs)
         if method == "moments" and not usable:
             raise DensnavError(
-                f"statistics: method 'moments' needs a legendre/monomial dictionary of moderate "
-                f"size, got {dictionary.spec}"
+                f"statistics: method 'moments' needs a product-polynomial dictionary "
+                f"(legendre/monomial) of moderate size, got {dictionary.spec}"
             )
-        use_moments = method == "moments" or (method == "auto" and usable)
+        use_moments = method == "moments" or (
+            method == "auto" and usable and _MomentEngine.pays_off(dictionary, n_inputs)
+        )
         self.method = "moments" if use_moments else "direct"
-        self._engine = _MomentEngine(dictionary, n_inputs) if self.method == "moments" else None
+        self._engine = (
+            _MomentEngine(dictionary, n_inputs, self.block_rows)  # type: ignore[arg-type]
+            if self.method == "moments" else None
+        )
         D, n, m = dictionary.n_features, dictionary.n_dims, self.n_inputs
         self._stats = SufficientStatistics.zeros(D, n, m)
         if self._engine is not None:
             e = self._engine
-            self._mom = np.zeros((e.n_weights,) + (e.L,) * n)
+            self._mom = np.zeros((e.n_moments, e.n_weights))
         self._pending = False
 
     def update(self, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray) -> None:
         """Add the samples (x_k, u_k, xdot_k) (rows; already validated) to the sums."""
+        if self._engine is not None:  # blocks its own rows; input moments: phi_0 = 1
+            self._engine.add_moments(self._mom, X, U, Xdot)
+            self._stats.n_samples += X.shape[0]
+            self._pending = self._pending or X.shape[0] > 0
+            return
         for s in range(0, X.shape[0], self.block_rows):
             sl = slice(s, s + self.block_rows)
             x, u, xd = X[sl], U[sl], Xdot[sl]
-            if self._engine is not None:
-                self._mom += self._engine.moments(x, self._engine.weights(u, xd))
-                self._pending = True
-            else:
-                Z = self._regressors(x, u)
-                dpsi = np.einsum("ndk,nk->nd", self.dictionary.grad(x), xd)
-                st = self._stats
-                st.G += Z.T @ Z
-                st.H += dpsi.T @ Z
-                st.Hx += xd.T @ Z
             self._stats.n_samples += x.shape[0]
-            self._stats.sum_u += u.sum(axis=0)
-            self._stats.sum_uu += u.T @ u
+            Z = self._regressors(x, u)
+            dpsi = np.einsum("ndk,nk->nd", self.dictionary.grad(x), xd)
+            st = self._stats
+            st.G += Z.T @ Z
+            st.H += dpsi.T @ Z
+            st.Hx += xd.T @ Z
+            st.sum_u += u.sum(axis=0)
+            st.sum_uu += u.T @ u
 
     def update_discrete(self, X: np.ndarray, U: np.ndarray, Xnext: np.ndarray) -> None:
         """Discrete EDMD sums: target Psi(x_next) regressed on z(x, u) (direct engine)."""
@@ -359,11 +529,15 @@ class StatisticsAccumulator:
         """The statistics accumulated so far (a copy)."""
         st = self._stats
         G, H, Hx = st.G, st.H, st.Hx
+        sum_u, sum_uu = st.sum_u.copy(), st.sum_uu.copy()
         if self._engine is not None and self._pending:
             G, H, Hx = self._engine.statistics(self._mom)
+            su, suu = self._engine.input_moments(self._mom)
+            sum_u += su
+            sum_uu += suu
         return SufficientStatistics(
             st.n_features, st.n_dims, st.n_inputs, G=G.copy(), H=H.copy(), Hx=Hx.copy(),
-            n_samples=st.n_samples, sum_u=st.sum_u.copy(), sum_uu=st.sum_uu.copy(),
+            n_samples=st.n_samples, sum_u=sum_u, sum_uu=sum_uu,
         )
 
 

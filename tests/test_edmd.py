@@ -90,6 +90,62 @@ def test_moments_equal_direct_and_partial_fit_merges():
     assert np.abs(merged.G - a.G).max() <= 1e-12 * np.abs(a.G).max()
 
 
+@pytest.mark.parametrize("n,m", [(1, 0), (1, 3), (2, 1), (3, 2)])
+@pytest.mark.parametrize("kind", ["legendre", "monomial"])
+def test_moment_engine_equals_direct_any_shape(n, m, kind):
+    """The moment engine (Chebyshev product moments, degree-2d triangle) reproduces the BLAS
+    sums for any state/input dimension, on an off-centre box and with rows slightly outside it;
+    block_rows smaller than N exercises the blocked accumulation."""
+    from estimation.statistics import StatisticsAccumulator
+
+    rng = np.random.default_rng(20 + n + 10 * m)
+    lo = rng.uniform(-2.0, 1.0, n)
+    box = Box(tuple(lo), tuple(lo + rng.uniform(0.5, 3.0, n)))
+    d = make_dictionary(f"{kind}:{4 if n == 3 else 6}", box)
+    X = box.lo_array + rng.uniform(-0.1, 1.1, (1500, n)) * box.widths
+    U, Xd = rng.normal(size=(1500, m)), rng.normal(size=(1500, n))
+    acc = StatisticsAccumulator(d, m, method="moments", block_rows=600)
+    acc.update(X, U, Xd)
+    a, b = acc.statistics, accumulate(d, X, U, Xd, "direct")
+    assert acc.method == "moments" and a.n_samples == b.n_samples == 1500
+    for k in ("G", "H", "Hx", "sum_u", "sum_uu"):
+        ref = max(np.abs(getattr(b, k)).max(initial=0.0), 1.0)
+        assert np.abs(getattr(a, k) - getattr(b, k)).max(initial=0.0) <= 1e-12 * ref, k
+
+
+def test_moment_engine_selected_by_interface():
+    """Engine choice goes through the ProductDictionary interface, not the dictionary class."""
+    from estimation.dictionaries import LegendreDictionary, OrthonormalDictionary, ProductDictionary
+    from estimation.statistics import StatisticsAccumulator
+
+    class Scaled:  # an unrelated class with product structure: psi = 3 * legendre
+        def __init__(self, base):
+            self.base, self.box, self.indices = base, base.box, base.indices
+            self.n_features, self.n_dims, self.spec = base.n_features, base.n_dims, "scaled"
+
+        def univariate_tables(self, X):
+            V, dV = self.base.univariate_tables(X)
+            return 3.0 ** (1.0 / X.shape[1]) * V, 3.0 ** (1.0 / X.shape[1]) * dV
+
+        def eval(self, X):
+            return 3.0 * self.base.eval(X)
+
+        def grad(self, X):
+            return 3.0 * self.base.grad(X)
+
+    base = LegendreDictionary(BOX, 5)
+    scaled = Scaled(base)
+    assert isinstance(scaled, ProductDictionary)
+    assert not isinstance(OrthonormalDictionary(base), ProductDictionary)
+    assert StatisticsAccumulator(OrthonormalDictionary(base), 2).method == "direct"
+    rng = np.random.default_rng(4)
+    X, U = uniform_samples(rng, 800)
+    a = accumulate(scaled, X, U, U, "moments")
+    b = accumulate(scaled, X, U, U, "direct")
+    assert np.abs(a.G - b.G).max() <= 1e-12 * np.abs(b.G).max()
+    assert np.abs(a.H - b.H).max() <= 1e-12 * np.abs(b.H).max()
+
+
 def test_known_structure_no_drift():
     rng = np.random.default_rng(3)
     X, U = uniform_samples(rng, 2000)
@@ -279,10 +335,15 @@ def test_double_integrator_four_states():
     U = rng.uniform(-1, 1, (3000, 2))
     Xdot = np.hstack([X[:, 2:], U])
     d = make_dictionary("legendre:3", box)
-    est = GeneratorEDMD(d).fit(X, U, Xdot)
-    assert est.method_ == "direct"  # moments do not pay off in 4-D
-    err = generator_error(est.generators_, d, double_integrator())
-    assert err["max"] <= 1e-8, err
+    est = {m: GeneratorEDMD(d, method=m).fit(X, U, Xdot) for m in ("moments", "direct")}
+    for m, e in est.items():
+        assert e.method_ == m
+        err = generator_error(e.generators_, d, double_integrator())
+        assert err["max"] <= 1e-8, (m, err)
+    a, b = est["moments"].statistics_, est["direct"].statistics_
+    for k in ("G", "H", "Hx"):  # the 4-D product recursion of the moment engine
+        ref = np.abs(getattr(b, k)).max()
+        assert np.abs(getattr(a, k) - getattr(b, k)).max() <= 1e-12 * ref, k
 
 
 def test_episode_selection_is_validated(tmp_path):

@@ -1,18 +1,27 @@
 """Benchmark of the generator-EDMD fit (issue 3).
 
 Prints one table: for N = 1e5 and 1e6 in-memory samples (and 1e7 rows from a zarr store through
-dask, chunked), D = 45 (legendre:8) and 153 (legendre:16) in 2-D with m = 2 inputs, the wall time
-and peak memory (tracemalloc: numpy allocations made during the call; the input arrays
-themselves are excluded) of
+dask, chunked), D = 45 (legendre:8) and 153 (legendre:16) in 2-D with m = 2 inputs, the wall and
+CPU time (best of ``--repeat`` runs without tracemalloc) and peak memory (one more run under
+tracemalloc: numpy allocations made during the call; the input arrays themselves are excluded)
+of
 
 * ``bare``: evaluating the dictionary plus one GEMM ``Psi^T Psi`` over the same rows, in chunks
   of 65536 rows (the baseline; same process, same run),
-* ``fit``: ``GeneratorEDMD(d).fit`` (moment engine, estimation.statistics),
+* ``fit``: ``GeneratorEDMD(d).fit`` (moment engine, estimation.statistics): the bilinear
+  regression ``dPsi ~ L (w (x) Psi)``, ``w = (1, u)``: P = 3 D regressors,
 * ``fit-direct``: the same fit with the generic BLAS engine (N = 1e5 only),
-* ``pykoopman``: ``pykoopman 1.2.1`` EDMDc with Polynomial(degree=8) observables on the same data
-  (discrete pairs), run in the separate venv /tmp/pk when it exists (D = 45 only).
+* ``pykoopman``: ``pykoopman 1.2.1`` ``Koopman(Polynomial(degree=8), EDMDc())`` on the SAME
+  samples (saved to .npy and loaded before the clock starts), as discrete pairs
+  ``(x, u, y = x + dt xdot)`` with dt = 0.05, run in a separate venv (``--pykoopman``; D = 45
+  only). Same dictionary span (total degree 8 in 2-D, 45 functions), but EDMDc's model is
+  LINEAR in u: ``Psi(y) ~ A Psi(x) + B u``, D + m = 47 regressors against our 3 D = 135, so it
+  solves a smaller regression; it also evaluates Psi on y.
 
-Run: ``python tests/benchmarks/bench_fit.py [--quick] [--no-1e7] [--pykoopman PYTHON]``.
+The summary below the table gives, per N, pykoopman / fit ratios of CPU time, wall time and peak
+memory from this same run (targets of issue 3: >= 20x faster, <= 1/10 of the memory).
+
+Run: ``python tests/benchmarks/bench_fit.py [--quick] [--no-1e7] [--repeat K] [--pykoopman PY]``.
 """
 
 from __future__ import annotations
@@ -40,34 +49,51 @@ from estimation.edmd import GeneratorEDMD  # noqa: E402
 BOX = Box.cube(2)
 CHUNK = 65536
 
+DT = 0.05
 PYKOOPMAN_SCRIPT = r"""
 import json, sys, time, tracemalloc
 import numpy as np
 import pykoopman as pk
-N, seed = int(sys.argv[1]), int(sys.argv[2])
-rng = np.random.default_rng(seed)
-X = rng.uniform(-1, 1, (N, 2)); U = rng.uniform(-1, 1, (N, 2)); Y = X + 0.05 * U
+path, repeat, dt = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+X, U, Xd = (np.load(f"{path}/{k}.npy") for k in ("x", "u", "xdot"))
+Y = X + dt * Xd  # exact discrete pairs of x' = u under a held input
+best = {"seconds": float("inf"), "cpu": float("inf")}
+def fit():
+    model = pk.Koopman(observables=pk.observables.Polynomial(degree=8),
+                       regressor=pk.regression.EDMDc())
+    return model.fit(X, y=Y, u=U)
+for r in range(repeat):  # times without tracemalloc, as for the densnav rows
+    c = time.process_time()
+    t = time.perf_counter()
+    model = fit()
+    best["seconds"] = min(best["seconds"], time.perf_counter() - t)
+    best["cpu"] = min(best["cpu"], time.process_time() - c)
 tracemalloc.start()
-c = time.process_time()
-t = time.perf_counter()
-model = pk.Koopman(observables=pk.observables.Polynomial(degree=8), regressor=pk.regression.EDMDc())
-model.fit(X, y=Y, u=U)
-sec = time.perf_counter() - t
-cpu = time.process_time() - c
-peak = tracemalloc.get_traced_memory()[1]
-print(json.dumps({"seconds": sec, "peak": peak, "cpu": cpu}))
+fit()
+best["peak"] = tracemalloc.get_traced_memory()[1]
+tracemalloc.stop()
+best["n_observables"] = int(model.A.shape[0])
+print(json.dumps(best))
 """
 
 
-def measure(fn):
-    """(wall seconds, peak bytes, CPU seconds of this process) of fn()."""
+def measure(fn, repeat: int = 1):
+    """(wall seconds, peak bytes, CPU seconds of this process) of fn().
+
+    Times are the best of ``repeat`` runs WITHOUT tracemalloc (it charges every traced
+    allocation, small views included, and would penalise code that makes many small arrays);
+    the peak comes from one more run under tracemalloc.
+    """
+    sec = cpu = np.inf
+    for _ in range(repeat):
+        c = time.process_time()
+        t = time.perf_counter()
+        fn()
+        sec = min(sec, time.perf_counter() - t)
+        cpu = min(cpu, time.process_time() - c)
     tracemalloc.start()
     tracemalloc.reset_peak()
-    c = time.process_time()
-    t = time.perf_counter()
     fn()
-    sec = time.perf_counter() - t
-    cpu = time.process_time() - c
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return sec, peak, cpu
@@ -99,10 +125,14 @@ def bare_dask(d, x):
     return dask.compute(dask.delayed(sum)(parts), scheduler="threads")[0]
 
 
-def pykoopman_row(python: str, N: int):
+def pykoopman_row(python: str, X, U, Xd, repeat: int):
+    """pykoopman's fit on the same samples, in a subprocess (its own venv)."""
     try:
-        out = subprocess.run([python, "-c", PYKOOPMAN_SCRIPT, str(N), "0"], capture_output=True,
-                             text=True, timeout=900, check=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, a in (("x", X), ("u", U), ("xdot", Xd)):
+                np.save(Path(tmp) / f"{name}.npy", a)
+            out = subprocess.run([python, "-c", PYKOOPMAN_SCRIPT, tmp, str(repeat), str(DT)],
+                                 capture_output=True, text=True, timeout=1800, check=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
     except (OSError, subprocess.SubprocessError, ValueError, IndexError) as exc:
         return {"error": f"{type(exc).__name__}: {str(exc)[:200]}"}
@@ -125,38 +155,44 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N = 1e4, 1e5 and 1e6 from zarr")
     ap.add_argument("--no-1e7", action="store_true", help="skip the zarr/dask row")
-    ap.add_argument("--pykoopman", default="/tmp/pk/bin/python",
-                    help="python of a venv with pykoopman ('' to skip)")
+    ap.add_argument("--repeat", type=int, default=3, help="best of K runs (in-memory rows)")
+    ap.add_argument("--pykoopman", default=os.environ.get("PYKOOPMAN_PYTHON", ""),
+                    help="python of a venv with pykoopman 1.2.1 (default $PYKOOPMAN_PYTHON; "
+                         "'' skips the row)")
     args = ap.parse_args()
     sizes = [10_000, 100_000] if args.quick else [100_000, 1_000_000]
     big = 1_000_000 if args.quick else 10_000_000
-    print(f"BLAS threads pinned: {PINNED}")
+    k = max(1, args.repeat)
+    print(f"BLAS threads pinned: {PINNED}; best of {k} runs (in-memory rows)")
     try:
         import threadpoolctl
 
         print("threadpoolctl:", threadpoolctl.threadpool_info())
     except ImportError:
         print("threadpoolctl: not installed (env vars only)")
-    rows = []
+    rows, versus = [], []
     for spec in ("legendre:8", "legendre:16"):
         d = make_dictionary(spec, BOX)
+        P = 3 * d.n_features
         for N in sizes:
             X, U, Xd = data(N)
-            tb, mb, cb = measure(lambda d=d, X=X: bare(d, X))
-            tf, mf, cf = measure(lambda d=d, X=X, U=U, Xd=Xd: GeneratorEDMD(d).fit(X, U, Xd))
+            tb, mb, cb = measure(lambda d=d, X=X: bare(d, X), k)
+            tf, mf, cf = measure(lambda d=d, X=X, U=U, Xd=Xd: GeneratorEDMD(d).fit(X, U, Xd), k)
             rows.append((spec, d.n_features, N, "bare", tb, mb, cb, cb))
-            rows.append((spec, d.n_features, N, "fit", tf, mf, cf, cb))
+            rows.append((spec, d.n_features, N, f"fit ({P} regr.)", tf, mf, cf, cb))
             if N == sizes[0]:
                 td, md, cd = measure(lambda d=d, X=X, U=U, Xd=Xd:
-                                     GeneratorEDMD(d, method="direct").fit(X, U, Xd))
-                rows.append((spec, d.n_features, N, "fit-direct", td, md, cd, cb))
-            if spec == "legendre:8" and args.pykoopman and Path(args.pykoopman).exists():
-                r = pykoopman_row(args.pykoopman, N)
+                                     GeneratorEDMD(d, method="direct").fit(X, U, Xd), k)
+                rows.append((spec, d.n_features, N, f"fit-direct ({P} regr.)", td, md, cd, cb))
+            if spec == "legendre:8" and args.pykoopman:
+                r = pykoopman_row(args.pykoopman, X, U, Xd, k)
                 if "error" in r:
                     print(f"pykoopman N={N}: {r['error']}")
                 else:
-                    rows.append((spec, d.n_features, N, "pykoopman", r["seconds"], r["peak"],
+                    what = f"pykoopman ({r['n_observables'] + U.shape[1]} regr.)"
+                    rows.append((spec, d.n_features, N, what, r["seconds"], r["peak"],
                                  r["cpu"], cb))
+                    versus.append((N, r["cpu"] / cf, r["seconds"] / tf, r["peak"] / mf))
             del X, U, Xd
     if not args.no_1e7:
         from densnav_data.dataset import TrajectoryDataset
@@ -166,7 +202,7 @@ def main() -> None:
             path = Path(tmp) / "big.zarr"
             t = time.perf_counter()
             make_store(path, big)
-            print(f"wrote {big} rows to {path} in {time.perf_counter() - t:.1f} s")
+            print(f"wrote {big} rows to a temporary zarr store in {time.perf_counter() - t:.1f} s")
             ds = TrajectoryDataset.open(path, check_values=False)
             x = ds.to_dask()["x"]
             for spec in ("legendre:8", "legendre:16"):
@@ -177,12 +213,20 @@ def main() -> None:
                 rows.append((spec, d.n_features, big, "fit (zarr+dask)", tf, mf, cf, cb))
     print()
     print("x bare = CPU seconds / CPU seconds of the bare baseline at the same size (robust to")
-    print("the load of a shared machine); wall seconds beside it. pykoopman runs in a subprocess.")
-    print(f"{'dictionary':<12} {'D':>4} {'N':>9} {'what':<18} {'wall s':>8} {'cpu s':>8} "
-          f"{'peak MB':>9} {'x bare':>7}")
+    print("the load of a shared machine); wall seconds beside it. pykoopman runs in a subprocess")
+    print("on the same samples; 'regr.' = regressors of the least-squares problem.")
+    print(f"{'dictionary':<12} {'D':>4} {'N':>9} {'what':<24} {'wall s':>8} {'cpu s':>8} "
+          f"{'peak MB':>9} {'x bare':>7} {'us/row':>7}")
     for spec, D, N, what, sec, peak, cpu, base in rows:
-        print(f"{spec:<12} {D:>4} {N:>9.0e} {what:<18} {sec:>8.3f} {cpu:>8.3f} "
-              f"{peak / 2**20:>9.1f} {cpu / base:>7.2f}")
+        print(f"{spec:<12} {D:>4} {N:>9.0e} {what:<24} {sec:>8.3f} {cpu:>8.3f} "
+              f"{peak / 2**20:>9.1f} {cpu / base:>7.2f} {cpu / N * 1e6:>7.3f}")
+    if versus:
+        print()
+        print("pykoopman EDMDc (linear in u, 47 regr.) / densnav fit (bilinear, 135 regr.),")
+        print("same samples, same degree-8 span, this run (targets: >= 20x time, >= 10x memory):")
+        for N, rc, rw, rm in versus:
+            print(f"  N = {N:>8.0e}: CPU time {rc:6.1f}x   wall time {rw:6.1f}x   "
+                  f"peak memory {rm:6.1f}x")
     sys.stdout.flush()
 
 
