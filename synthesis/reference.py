@@ -345,18 +345,28 @@ def _time_grid(T: float, span: float, n_fine: int, growth: float,
     return np.asarray(edges)
 
 
-def _build_transcription(A: np.ndarray, a: np.ndarray, B: np.ndarray, edges: np.ndarray,
-                         n_gauss: int) -> _Transcription:
+def _discretisation(A: np.ndarray, a: np.ndarray, B: np.ndarray
+                    ) -> Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``tau -> (E, G, g)``: the exact step ``x(tau) = E x + G u + g`` of ``x' = A x + a + B u``
+    under a constant input (one matrix exponential of the augmented system)."""
     n, m = B.shape
-    K = edges.size - 1
-    s, gw = np.polynomial.legendre.leggauss(n_gauss)
-    frac = 0.5 * (s + 1.0)
     aug = np.zeros((n + m + 1, n + m + 1))
     aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m] = A, B, a
 
     def disc(tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         E = scipy.linalg.expm(aug * tau)
         return E[:n, :n], E[:n, n:n + m], E[:n, n + m]
+
+    return disc
+
+
+def _build_transcription(A: np.ndarray, a: np.ndarray, B: np.ndarray, edges: np.ndarray,
+                         n_gauss: int) -> _Transcription:
+    n, m = B.shape
+    K = edges.size - 1
+    s, gw = np.polynomial.legendre.leggauss(n_gauss)
+    frac = 0.5 * (s + 1.0)
+    disc = _discretisation(A, a, B)
 
     Q = K * n_gauss
     P = np.zeros((Q + K, n, n))
@@ -474,16 +484,15 @@ def _feedback_rollout(policy: Policy, A: np.ndarray, a: np.ndarray, B: np.ndarra
     The held-input trajectory is an admissible open-loop trajectory, so its objective is a
     valid value for the reference.
     """
-    n, m = B.shape
+    m = B.shape[1]
     R, K = X0.shape[0], edges.size - 1
-    aug = np.zeros((n + m + 1, n + m + 1))
-    aug[:n, :n], aug[:n, n:n + m], aug[:n, n + m] = A, B, a
     gauss = 0.5 * (1.0 + np.array([-1.0, 1.0]) / np.sqrt(3.0))
     cache: dict[float, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    exact = _discretisation(A, a, B)
 
-    def disc(tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        E = scipy.linalg.expm(aug * tau)
-        return E[:n, :n].T, E[:n, n:n + m].T, E[:n, n + m]
+    def disc(tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # row-vector form
+        E, G, g = exact(tau)
+        return E.T, G.T, g
 
     weights = [_weight(tm) for tm in terms]
     bases = [_basis(tm) for tm in terms]

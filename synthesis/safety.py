@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from synthesis.baselines import obstacles_from_problem, position_dims
+from synthesis.baselines import obstacles_from_region, position_dims
 
 Policy = Callable[[np.ndarray, float], np.ndarray]
 
@@ -101,8 +101,9 @@ class BarrierFilter:
         if position_dims(problem) != problem.box.n:
             raise DensnavError("safety filter: the barrier condition n . u >= -alpha h is for "
                                "the velocity robot (x' = u); the force robot is not supported")
-        hard = [r for r in (problem.unsafe or []) if float(r.gamma) == 0.0]
-        self.obstacles = obstacles_from_problem(_with_regions(problem, hard))
+        n_pos = position_dims(problem)
+        self.obstacles = [obs for region in (problem.unsafe or []) if float(region.gamma) == 0.0
+                          for obs in obstacles_from_region(region, n_pos)]
         self.policy = policy
         self.alpha = float(alpha)
         self.margin = float(margin)
@@ -134,14 +135,3 @@ class BarrierFilter:
         return {"safety_filter": "control barrier (x' = u)", "alpha": self.alpha,
                 "margin": self.margin, "obstacles": [o.name for o in self.obstacles],
                 "policy": inner() if callable(inner) else type(self.policy).__name__}
-
-
-class _with_regions:
-    """A view of ``problem`` whose unsafe list is ``regions`` (the rest delegated)."""
-
-    def __init__(self, problem: Any, regions: list[Any]) -> None:
-        self._problem = problem
-        self.unsafe = regions
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._problem, name)
