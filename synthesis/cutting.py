@@ -12,6 +12,10 @@ on the dense rows (HiGHS 2.0 s, Clarabel 2.6 s there). This module solves the sa
    ``(A N)^T S^-1 Lam (A N)`` is one BLAS syrk per iteration with a regularised Cholesky
    (``scipy.linalg.cho_factor``) and iterative refinement. It fails fast (stall detection
    after a few iterations, a time budget) and detects unboundedness (an improving ray).
+   On thin, degenerate optima (RBF D = 101: multipliers ~1e4, the normal equations cannot
+   resolve the dual residual below ~1e-6) its primal feasible, complementary point is
+   **crossed over** to an optimal vertex (:func:`_crossover`, a dense primal active-set
+   method with Harris's ratio test; measured 6 pivots, ~10 ms there).
 2. **Certificate** (:func:`certify`, :func:`certify_ray`): the IPM's point and multipliers are
    checked on the original sparse full-grid matrices, independently of the iterate: relative
    primal residual, dual residual and duality gap <= 1e-8 make the point optimal for the full
@@ -49,6 +53,11 @@ GONDZIO = 2  # centrality correctors per iteration
 RAY_FROM = 1e3  # a non-converged iterate this much larger than the start is tested as a ray
 RAY_TOL = 1e-8  # largest row increase along a ray, relative to the objective's increase
 SMALL_GROUP = 8  # row groups with at most this many rows are always in the working set
+# rows with slack below this (x (1 + max |b|)) start the crossover's working set; the next
+# value is tried when the vertex found fails the internal checks
+CROSSOVER_ACT = (1e-9, 0.0)
+HARRIS = 1e-10  # feasibility tolerance of the crossover's ratio test (x (1 + max |b|))
+CROSSOVER_PIVOTS = 600  # pivot cap of the crossover (measured: 16 pivots on RBF D = 101)
 
 
 @dataclass
@@ -148,6 +157,7 @@ class IPMResult:
     y_eq: np.ndarray | None = None
     ray: np.ndarray | None = None  # improving recession direction when status "unbounded"
     seconds: float = 0.0
+    pivots: int = 0  # crossover pivots (0: the IPM's own point)
 
 
 def _null_space(E: np.ndarray, e: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray,
@@ -175,7 +185,7 @@ def _weighted_gram(B: np.ndarray, w: np.ndarray) -> np.ndarray:
 def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
               rows: DenseRowBlocks, *, tol: float = 1e-9, max_iter: int = 80,
               budget: float | None = None, stall: int | None = 4,
-              verbose: bool = False) -> IPMResult:
+              crossover: bool = True, verbose: bool = False) -> IPMResult:
     """Mehrotra predictor-corrector for ``max c.x  s.t.  A_eq x = b_eq, A_ub x <= b_ub``.
 
     The equalities are eliminated once: ``x = x0 + N w`` with an orthonormal null-space basis
@@ -189,12 +199,19 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
     below ``tol`` directly or after :func:`_polish` (an active-set correction of the
     multipliers; near a thin optimum the normal equations cannot resolve the dual residual
     below ~1e-6, measured). A run that stopped early is polished too when it got below
-    ``POLISH_FROM``. The point is a candidate only: :func:`certify` checks it on the full LP.
+    ``POLISH_FROM``. When the polish fails too (status "dual residual") and ``crossover``,
+    :func:`_crossover` pivots the point to a vertex, accepted when it is primal feasible,
+    complementary and dual feasible to ``tol`` (``IPMResult.pivots`` > 0). The point is a
+    candidate only: :func:`certify` checks it on the full LP.
 
-    Fails fast: ``"stalled"`` when the worse of the relative primal residual and gap has not
-    halved over ``stall`` iterations after the first 6 (measured: thin feasible sets (RBF
-    D = 101) stall at iteration 9, 0.07 s against a 2.6 s full solve; legendre:27 diverges
-    and stops at iteration ~9), ``"budget"`` when ``budget`` seconds are exceeded.
+    Centring: ``sigma = max((mu_aff / mu)^3, (1 - alpha_aff)^3)`` (short affine steps centre
+    more; RBF D = 101: 44 -> 34 iterations, legendre:13 unchanged at 20).
+
+    Fails fast: ``"stalled"`` when neither the worse of the relative primal residual and gap
+    nor the primal residual alone has halved over ``stall`` iterations after the first 6
+    (measured: RBF D = 101 in the split-bounds form stalls at iteration 13, 0.1-0.2 s against
+    a 3.3 s full solve; in the HiGHS form its primal residual keeps halving through the slow
+    iterations 5-20 and it converges), ``"budget"`` when ``budget`` seconds are exceeded.
     Equality multipliers are recovered from the QR of ``A_eq^T`` at the end.
     """
     t_start = time.perf_counter()
@@ -254,6 +271,8 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
 
     history: list[float] = []
     sizes: list[float] = []
+    pivots = 0
+    r_hist: list[float] = []
     w_scale = 1.0 + float(np.abs(w).max(initial=0.0))
     ray = None
     status, it, alpha = "max_iter", 0, 1.0
@@ -264,6 +283,7 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
         pobj = float(qr @ w) + q0
         merit = max(np.abs(ru).max(initial=0.0) / nb, gap / (1.0 + abs(pobj)))
         history.append(merit)
+        r_hist.append(np.abs(ru).max(initial=0.0) / nb)
         if verbose:
             print(f"ipm {it:3d} obj {-pobj:.10g} gap {gap:.2e} rd "
                   f"{np.abs(rd).max(initial=0):.2e} ru {np.abs(ru).max(initial=0):.2e} "
@@ -288,7 +308,8 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
                 break
         # fail fast: no halving of the primal residual / gap over `stall` iterations, unless
         # the iterate is running off along a ray (|w| doubled over the window)
-        if (stall and it >= 6 and merit > 0.5 * history[-1 - stall]
+        if (stall and it >= max(6, stall) and merit > 0.5 * history[-1 - stall]
+                and r_hist[-1] > 0.5 * r_hist[-1 - stall]
                 and not size > 2.0 * sizes[-1 - stall] > RAY_FROM * w_scale / 2.0):
             status = "stalled"
             break
@@ -310,6 +331,9 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
         ap, ad = max_step(s, ds), max_step(lam, dlam)
         mu_aff = float((s + ap * ds) @ (lam + ad * dlam)) / m
         sigma = min(1.0, (mu_aff / mu) ** 3) if mu > 0 else 0.0
+        # short affine steps (a badly centred iterate, thin feasible sets): centre more.
+        # Measured on RBF D = 101: 44 -> 34 iterations; legendre:13 unchanged (20)
+        sigma = max(sigma, (1.0 - min(ap, ad)) ** 3)
         target = sigma * mu
         dw, ds, dlam = newton(lam * s + ds * dlam - target)
         ap, ad = max_step(s, ds), max_step(lam, dlam)
@@ -350,6 +374,32 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
             status, w, s, lam = "optimal", w_p, s_p, lam_p
         elif status == "polish":
             status = "dual residual"
+    if crossover and status == "dual residual":
+        # primal feasible and complementary, but the multipliers are not resolved (thin,
+        # degenerate optimum: RBF D = 101 has multipliers summing to 1.5e4 and a dual
+        # residual stuck at 1e-6): move the primal point to an optimal vertex by pivots
+        # the crossover may cost at most as much again as the IPM did (a pivot is one LU of
+        # the k x k working rows: cheap at D = 100, ~30 ms at D = 400)
+        deadline = time.perf_counter() + max(0.1, time.perf_counter() - t_start)
+        for act in CROSSOVER_ACT:
+            xo_status, w_x, lam_x, n_piv = _crossover(B, br, qr, w, act_tol=act * nb,
+                                                      harris=HARRIS * nb, deadline=deadline)
+            pivots += n_piv
+            ok = xo_status == "optimal" and lam_x is not None
+            if ok:
+                # the vertex must be primal feasible and complementary (else a nearly
+                # dependent working set was projected badly: retry with another start)
+                s_x = br - B @ w_x
+                obj = 1.0 + abs(float(qr @ w_x) + q0)
+                ok = (float(s_x.min(initial=0.0)) >= -tol * nb
+                      and abs(float(lam_x @ s_x)) <= 1e-2 * tol * obj
+                      and np.abs(qr + B.T @ lam_x).max(initial=0.0) <= tol * nq)
+            if verbose:
+                print(f"crossover (start slack {act:.0e}): {xo_status} after {n_piv} pivots, "
+                      f"{'accepted' if ok else 'rejected'}")
+            if ok:
+                status, w, lam, s = "optimal", w_x, lam_x, s_x
+                break
     x = x0 + N @ w
     lam_ub = lam / rows.norms
     y_eq = None
@@ -358,7 +408,7 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
         y = -sla.solve_triangular(R1, Q1.T @ (q + rows.rmatvec(lam)))
         y_eq = y / en
     return IPMResult(status, x, s, lam, it, lam_ub=lam_ub, y_eq=y_eq, ray=ray,
-                     seconds=time.perf_counter() - t_start)
+                     seconds=time.perf_counter() - t_start, pivots=pivots)
 
 
 def _newton(B: np.ndarray, H: np.ndarray, cf: tuple, rd: np.ndarray, ru: np.ndarray,
@@ -383,6 +433,102 @@ def _newton(B: np.ndarray, H: np.ndarray, cf: tuple, rd: np.ndarray, ru: np.ndar
         ds = -ru - B @ dw
         dlam = (-comp - lam * ds) / s
     return dw, ds, dlam
+
+
+def _crossover(B: np.ndarray, br: np.ndarray, qr: np.ndarray, w: np.ndarray, *,
+               act_tol: float, harris: float = 0.0, max_pivots: int = CROSSOVER_PIVOTS,
+               deadline: float | None = None) -> tuple[str, np.ndarray, np.ndarray | None, int]:
+    """Primal active-set (simplex) method for ``min qr.w  s.t.  B w <= br`` from a primal
+    feasible, near-optimal w (the IPM's point): a crossover to an optimal vertex.
+
+    Working set W: linearly independent rows held at equality, started from the rows with
+    slack <= ``act_tol`` (pivoted QR, w projected onto them). While ``|W| < k`` the point moves
+    along the projected steepest descent direction of its face; at a vertex the multipliers
+    ``B_W^T lam = -qr`` are solved (LU), the row of the most negative one leaves and the
+    point moves along the edge ``B_W p = -e_j``. The ratio test over all rows picks the
+    entering row (ties: the fastest-rising). Optimal when every working multiplier is
+    >= -1e-12 x the largest; the returned point and multipliers are then checked on the full
+    LP by :func:`certify` (nothing here is trusted). Returns (status, w, lam, pivots) with
+    status "optimal" | "unbounded" | "singular" | "max_pivots" (also when ``deadline``, a
+    ``time.perf_counter()`` value, has passed).
+    """
+    m, k = B.shape
+    s = br - B @ w
+    cand = np.flatnonzero(s <= act_tol)
+    work: list[int] = []
+    if cand.size:
+        _, R, piv = sla.qr(B[cand].T, mode="economic", pivoting=True)
+        d = np.abs(np.diag(R))
+        work = [int(i) for i in cand[piv[:int(np.sum(d > 1e-9 * d[0]))]]]
+        BW = B[work]
+        w = w + np.linalg.lstsq(BW, br[work] - BW @ w, rcond=None)[0]
+        s = br - B @ w
+    pivots = 0
+    while pivots < max_pivots:
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        BW = B[work]
+        drop: int | None = None
+        if len(work) < k:
+            if work:
+                Q, _ = np.linalg.qr(BW.T)
+                p = -(qr - Q @ (Q.T @ qr))
+            else:
+                p = -qr.copy()
+            if np.linalg.norm(p) <= 1e-12 * (1.0 + np.linalg.norm(qr)):
+                lam_w = np.linalg.lstsq(BW.T, -qr, rcond=None)[0]
+                j = int(np.argmin(lam_w))
+                if lam_w[j] >= -1e-12 * max(1.0, float(np.abs(lam_w).max())):
+                    lam = np.zeros(m)
+                    lam[work] = lam_w
+                    return "optimal", w, lam, pivots
+                work.pop(j)  # leave the face of row j (its multiplier is negative)
+                pivots += 1
+                continue
+        else:
+            try:
+                lu = sla.lu_factor(BW, check_finite=False)
+            except (np.linalg.LinAlgError, ValueError):
+                return "singular", w, None, pivots
+            # the vertex itself from its rows (drift of the incremental steps would break
+            # complementarity: the multipliers are ~1e4 on thin sets)
+            w = sla.lu_solve(lu, br[work], check_finite=False)
+            s = br - B @ w
+            lam_w = sla.lu_solve(lu, -qr, trans=1, check_finite=False)
+            if not (np.all(np.isfinite(lam_w)) and np.all(np.isfinite(w))):
+                return "singular", w, None, pivots
+            j = int(np.argmin(lam_w))
+            if lam_w[j] >= -1e-12 * max(1.0, float(np.abs(lam_w).max())):
+                lam = np.zeros(m)
+                lam[work] = lam_w
+                return "optimal", w, lam, pivots
+            e = np.zeros(k)
+            e[j] = 1.0
+            p = -sla.lu_solve(lu, e, check_finite=False)
+            drop = j
+        Bp = B @ p
+        inside = np.zeros(m, dtype=bool)
+        inside[work] = True
+        rising = np.flatnonzero((Bp > 1e-12 * np.linalg.norm(p)) & ~inside)
+        if rising.size == 0:
+            return "unbounded", w, None, pivots
+        # Harris's two-pass ratio test: the largest pivot among the rows that block within
+        # the feasibility tolerance `harris` (near-parallel rows, thin sets: the smallest
+        # ratio alone picks nearly singular bases)
+        sr = np.maximum(s[rising], 0.0)
+        t_cap = float(np.min((sr + harris) / Bp[rising]))
+        ok_rows = np.flatnonzero(sr / Bp[rising] <= t_cap)
+        pick = ok_rows[int(np.argmax(Bp[rising][ok_rows]))]
+        enter = int(rising[pick])
+        tmin = float(sr[pick] / Bp[rising][pick])
+        w = w + tmin * p
+        if drop is None:
+            work.append(enter)
+        else:
+            work[drop] = enter
+        s = br - B @ w
+        pivots += 1
+    return "max_pivots", w, None, pivots
 
 
 def _polish(B: np.ndarray, br: np.ndarray, qr: np.ndarray, w: np.ndarray, s: np.ndarray,

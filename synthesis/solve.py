@@ -164,7 +164,9 @@ def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str
         if cert.ok and accept_ipm:
             # the dense IPM's own point, optimal for the full LP by its verified certificate
             sol = Solution("optimal", pred.x, float(mats["c"] @ pred.x), 0.0,
-                           time.perf_counter() - t0, solver, method="dense-ipm (verified)",
+                           time.perf_counter() - t0, solver,
+                           method=("dense-ipm + crossover (verified)" if pred.pivots
+                                   else "dense-ipm (verified)"),
                            rounds=0, working_rows=rows.n_rows, max_violation=cert.primal,
                            predictor_iterations=pred.iterations, predictor_status=pred.status)
             sol.certificate = cert.describe()
@@ -238,7 +240,9 @@ def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: f
         matrices (relative primal residual, dual residual and duality gap <= ``CERT_TOL``;
         ``Solution.method`` "dense-ipm (verified)", status "optimal", the residuals in
         ``Solution.certificate``), and an improving recession direction verified the same way
-        returns status "unbounded" (method "dense-ipm (verified ray)"). A converged but
+        returns status "unbounded" (method "dense-ipm (verified ray)"); "dense-ipm +
+        crossover (verified)" when the IPM's point was pivoted to a vertex first (thin,
+        degenerate optima: RBF D = 101). A converged but
         unverified IPM goes on to constraint generation (below); an IPM that stalls fails
         fast (measured: 8-10 iterations, ~3 % of the full solve on thin feasible sets) and
         the full solve answers. ``"cutting"``: constraint generation always (the IPM only

@@ -138,18 +138,55 @@ def test_certificate_accepts_the_optimum_and_rejects_wrong_points(problem):
     assert max(cert.primal, cert.dual) <= 1e-15  # feasible, dual feasible: only the gap fails
 
 
-def test_predictor_fails_fast_on_a_thin_feasible_set(problem):
-    """RBF D = 101 (largest uniform slack 0.003 of the rows): the predictor either converges
-    or gives up within a few iterations, and auto then returns the full solve's optimum."""
+def test_thin_feasible_set_is_solved_by_crossover(problem):
+    """RBF D = 101 (largest uniform slack 0.003 of the rows, ~650 of 2700 rows active at the
+    optimum, multipliers summing to ~1e4): the IPM gets primal feasible and complementary but
+    cannot resolve the dual residual; the crossover moves its point to an optimal vertex whose
+    certificate holds on the full LP, with the full solve's objective (rel 1e-6, HiGHS's
+    tolerance) and every full-grid row satisfied."""
     prog = _program(problem, "ortho:rbf:grid=10,width=0.25")
     mats = prog.lp.matrices()
     rows = DenseRowBlocks.from_program(prog.lp)
     res = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows)
-    assert res.status == "optimal" or res.iterations <= 15
+    assert res.status == "optimal" and res.pivots > 0
+    assert certify(mats, res.x, res.lam_ub, res.y_eq).ok
+    # without the crossover the same run is not verifiable
+    raw = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows, crossover=False)
+    assert raw.status != "optimal" or not certify(mats, raw.x, raw.lam_ub, raw.y_eq).ok
     auto = solve_program(prog, "highs")
     full = solve_program(prog, "highs", method="full")
     assert auto.status == full.status == "optimal"
+    assert auto.method == "dense-ipm + crossover (verified)"
     assert auto.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+    _assert_full_feasible(prog, auto.z, 1e-8)
+
+
+def _unit_rows(A, b):
+    nrm = np.linalg.norm(A, axis=1)
+    return A / nrm[:, None], b / nrm
+
+
+def test_crossover_reaches_a_degenerate_vertex():
+    """max x + y s.t. x <= 1, y <= 1, x + y <= 2, x >= 0, y >= 0: the optimum (1, 1) is a
+    degenerate vertex (three active rows). From an interior point the crossover ends there,
+    with multipliers that are dual feasible and complementary."""
+    B, br = _unit_rows(np.array([[1.0, 0], [0, 1], [1, 1], [-1, 0], [0, -1]]),
+                       np.array([1.0, 1, 2, 0, 0]))
+    qr = -np.array([1.0, 1.0])  # minimise -(x + y)
+    status, w, lam, pivots = cutting._crossover(B, br, qr, np.array([0.2, 0.3]), act_tol=0.0)
+    assert status == "optimal" and pivots >= 2
+    np.testing.assert_allclose(w, [1.0, 1.0], atol=1e-12)
+    assert lam.min() >= -1e-12
+    np.testing.assert_allclose(qr + B.T @ lam, 0.0, atol=1e-12)
+    assert abs(lam @ (br - B @ w)) <= 1e-12
+
+
+def test_crossover_reports_an_unbounded_direction():
+    """max x s.t. y <= 1, -y <= 1: x grows without bound along the face."""
+    B, br = _unit_rows(np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([1.0, 1.0]))
+    status, _, lam, _ = cutting._crossover(B, br, np.array([-1.0, 0.0]), np.zeros(2),
+                                           act_tol=0.0)
+    assert status == "unbounded" and lam is None
 
 
 def test_dense_rows_match_the_sparse_matrices(problem):
