@@ -642,7 +642,8 @@ def predicted_rows(rows: DenseRowBlocks, pred: IPMResult, n_free: int, *,
     """Rows the predictor sees as active: ``lam_i >= ratio * s_i``, and at least the
     ``factor * n_free`` rows of largest ``lam_i / s_i`` (a vertex has ``n_free`` = n - n_eq
     active rows), plus every small group."""
-    score = pred.lam / pred.slack
+    score = np.divide(pred.lam, pred.slack, out=np.full_like(pred.lam, np.inf),
+                      where=pred.slack > 0)
     keep = score >= ratio
     k = min(rows.n_rows, int(np.ceil(factor * max(n_free, 1))))
     keep[np.argsort(-score)[:k]] = True

@@ -35,6 +35,11 @@ AUTO_CUTTING_NNZ = 200_000
 PREDICTOR_BUDGET = 0.5
 # relative primal / dual residual and duality gap under which the dense IPM's point is accepted
 CERT_TOL = 1e-8
+# the constraint-generation loop gives up (full solve instead) once it has spent this multiple
+# of the expected full solve or its working set holds this fraction of the rows (measured:
+# the concentrated disk-hard program, 8 rounds and 3,444 working rows, 40 s against 5.2 s)
+CUTTING_BUDGET = 1.0
+CUTTING_MAX_FRACTION = 0.5
 
 
 @dataclass
@@ -156,8 +161,8 @@ def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str
     # the predictor fails fast (stall / divergence within a few iterations, or this budget:
     # a fraction of the expected full solve, ~1.2e-8 s x nonzeros x columns measured with
     # HiGHS ipm on legendre:13, 2 s)
-    budget = PREDICTOR_BUDGET * 1.2e-8 * mats["A_ub"].nnz * mats["c"].shape[0]
-    pred = dense_ipm(mats["c"], A_eq, mats["b_eq"], rows, budget=budget)
+    expected_full = 1.2e-8 * mats["A_ub"].nnz * mats["c"].shape[0]
+    pred = dense_ipm(mats["c"], A_eq, mats["b_eq"], rows, budget=PREDICTOR_BUDGET * expected_full)
     cert = None
     if pred.status == "optimal":
         cert = certify(mats, pred.x, pred.lam_ub, pred.y_eq, tol=CERT_TOL)
@@ -195,6 +200,12 @@ def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str
         if sub_opts["highs_options"].get("solver") == "ipm":
             sub_opts["highs_options"]["solver"] = "simplex"
     for rnd in range(1, max_rounds + 1):
+        spent = time.perf_counter() - t0
+        if rnd > 1 and not trust_stalled and (
+                spent > CUTTING_BUDGET * expected_full
+                or working.size > CUTTING_MAX_FRACTION * rows.n_rows):
+            return (f"constraint generation over budget ({spent:.1f} s, {working.size} of "
+                    f"{rows.n_rows} rows after {rnd - 1} rounds)")
         sub = dict(mats, A_ub=mats["A_ub"][working], b_ub=mats["b_ub"][working])
         sol = _solve_matrices(sub, solver, ridge=0.0, verbose=verbose, solver_options=sub_opts)
         compile_s += sol.compile_seconds

@@ -240,3 +240,22 @@ def test_dense_ipm_detects_an_unbounded_lp():
     assert not certify_ray(mats, np.array([1.0, -1.0, 0.0]))[0]  # breaks x1 >= 0
     assert not certify_ray(mats, np.array([2.0, 0.0, 2.0]))[0]  # breaks x0 - x1 <= 1
     assert not certify_ray(mats, np.array([0.0, 0.0, 0.0]))[0]
+
+
+def test_predicted_rows_rank_rows_with_zero_slack_first() -> None:
+    """A row the predictor left exactly tight (slack 0) is active: it must rank first, not
+    poison the ranking with 0/0 (measured: NaN scores sent the concentrated disk-hard program
+    through 8 rounds and 3,444 working rows, 40 s against 1.4 s ranked correctly)."""
+    import warnings
+    from types import SimpleNamespace
+
+    from synthesis.cutting import IPMResult, predicted_rows
+
+    lam = np.array([0.0, 1.0, 1e-9, 2.0, 0.0, 0.5])
+    slack = np.array([0.0, 0.0, 1.0, 1e-6, 1.0, 1e-3])
+    pred = IPMResult("optimal", np.zeros(2), slack, lam, 10)
+    rows = SimpleNamespace(n_rows=6, rows=[slice(0, 6)] * 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        keep = predicted_rows(rows, pred, n_free=2, ratio=1e-2, factor=1.0)
+    assert set(keep) == {0, 1, 3, 5}  # zero slack (also with lam = 0), then lam / s >= 1e-2
