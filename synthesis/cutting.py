@@ -123,20 +123,6 @@ class DenseRowBlocks:
                 out[r] += M @ N[s]
         return out
 
-    def gram(self, w: np.ndarray) -> np.ndarray:
-        """``A^T diag(w) A`` assembled block pair by block pair (dense BLAS)."""
-        H = np.zeros((self.n, self.n))
-        for r, gparts in zip(self.rows, self.parts, strict=True):
-            wr = w[r]
-            for a, (sa, Ma) in enumerate(gparts):
-                WMa = Ma * wr[:, None]
-                for sb, Mb in gparts[a:]:
-                    blk = WMa.T @ Mb
-                    H[sa, sb] += blk
-                    if sb != sa:
-                        H[sb, sa] += blk.T
-        return H
-
 
 @dataclass
 class IPMResult:

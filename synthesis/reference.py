@@ -439,12 +439,17 @@ def _candidate_points(terms: list[Any], box: Any) -> np.ndarray:
     return np.vstack(pts)
 
 
-def _instant_peaks(terms: list[Any], box: Any, times: np.ndarray) -> np.ndarray:
-    """(len(times), n): the candidate point maximising ``m(x, t) = sum_i w_i(t) b_i(x)``."""
+def _best_candidates(terms: list[Any], box: Any, weights: np.ndarray) -> np.ndarray:
+    """(T, n): per row of ``weights`` (T, I), the candidate point maximising
+    ``sum_i weights[t, i] b_i(x)``."""
     C = _candidate_points(terms, box)
     Bv = np.stack([np.asarray(_basis(tm)(C), dtype=float) for tm in terms], axis=1)  # (C, I)
-    Wv = np.stack([_weight(tm)(times) for tm in terms], axis=1)  # (T, I)
-    return C[np.argmax(Wv @ Bv.T, axis=1)]
+    return C[np.argmax(np.atleast_2d(weights) @ Bv.T, axis=1)]
+
+
+def _instant_peaks(terms: list[Any], box: Any, times: np.ndarray) -> np.ndarray:
+    """(len(times), n): the candidate point maximising ``m(x, t) = sum_i w_i(t) b_i(x)``."""
+    return _best_candidates(terms, box, np.stack([_weight(tm)(times) for tm in terms], axis=1))
 
 
 def _tracking_policy(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndarray,
@@ -528,13 +533,9 @@ def _feedback_rollout(policy: Policy, A: np.ndarray, a: np.ndarray, B: np.ndarra
 
 
 def _peak(terms: list[Any], box: Any, T: float) -> np.ndarray:
-    """Grid argmax of the time-integrated objective sum_i (int_0^T w_i) b_i."""
-    G = box.grid(41)
-    total = np.zeros(G.shape[0])
-    for term in terms:
-        wint = float(_integral_of_weight(_weight(term), np.zeros(1), T)[0])
-        total += wint * np.asarray(_basis(term)(G), dtype=float)
-    return G[int(np.argmax(total))]
+    """Candidate argmax of the time-integrated objective sum_i (int_0^T w_i) b_i."""
+    wint = [float(_integral_of_weight(_weight(tm), np.zeros(1), T)[0]) for tm in terms]
+    return _best_candidates(terms, box, np.asarray(wint))[0]
 
 
 def _steer_controls(X0: np.ndarray, waypoints: list[np.ndarray] | np.ndarray,

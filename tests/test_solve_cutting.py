@@ -195,10 +195,11 @@ def test_dense_rows_match_the_sparse_matrices(problem):
     rows = DenseRowBlocks.from_program(prog.lp)
     A = sp.diags(1.0 / rows.norms) @ mats["A_ub"]
     rng = np.random.default_rng(0)
-    x, y, w = rng.normal(size=A.shape[1]), rng.normal(size=A.shape[0]), rng.random(A.shape[0])
+    x, y = rng.normal(size=A.shape[1]), rng.normal(size=A.shape[0])
+    N = rng.normal(size=(A.shape[1], 5))
     np.testing.assert_allclose(rows.matvec(x), A @ x, atol=1e-12)
     np.testing.assert_allclose(rows.rmatvec(y), A.T @ y, atol=1e-10)
-    np.testing.assert_allclose(rows.gram(w), (A.T @ sp.diags(w) @ A).toarray(), atol=1e-9)
+    np.testing.assert_allclose(rows.times(N), A @ N, atol=1e-11)
     np.testing.assert_allclose(rows.b, mats["b_ub"] / rows.norms)
 
 
