@@ -47,7 +47,8 @@ import scipy.linalg.blas as blas
 from synthesis.program import LinearProgram
 
 REG = 1e-10  # primal regularisation of the normal matrix (rows have unit norm)
-REFINE = 3  # refinement steps of each Newton direction
+REFINE = 3  # refinement steps of each Newton direction against the dual equation ...
+REFINE_FROM = 1e-3  # ... once the IPM's merit is below this (one step before)
 POLISH_FROM = 1e-5  # a failed IPM run is still polished below this merit
 GONDZIO = 2  # centrality correctors per iteration
 RAY_FROM = 1e3  # a non-converged iterate this much larger than the start is tested as a ray
@@ -79,10 +80,9 @@ class DenseRowBlocks:
     @classmethod
     def from_program(cls, lp: LinearProgram, drop: set[str] | None = None) -> DenseRowBlocks:
         drop = drop or set()
-        groups = [g for g in lp.groups if g.kind == "ub"]
         rows, parts, bs, norms, names = [], [], [], [], []
         start = 0
-        for g, (gparts, b) in zip(groups, lp._rows["ub"], strict=True):
+        for g, gparts, b in lp.row_groups("ub"):
             if g.name in drop:
                 continue
             dense = [(s, np.asarray(Mb.toarray(), dtype=float)) for s, Mb in gparts]
@@ -195,9 +195,11 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
 
     Fails fast: ``"stalled"`` when neither the worse of the relative primal residual and gap
     nor the primal residual alone has halved over ``stall`` iterations after the first 6
-    (measured: RBF D = 101 in the split-bounds form stalls at iteration 13, 0.1-0.2 s against
-    a 3.3 s full solve; in the HiGHS form its primal residual keeps halving through the slow
-    iterations 5-20 and it converges), ``"budget"`` when ``budget`` seconds are exceeded.
+    (measured: RBF D = 101 given in the split-bounds form, with the auxiliary variables left
+    in, stalls at iteration 13; :func:`synthesis.solve.solve_program` therefore hands it the
+    LP with defined blocks substituted away, where the primal residual keeps halving through
+    the slow iterations 5-20 and it converges), ``"budget"`` when ``budget`` seconds are
+    exceeded.
     Equality multipliers are recovered from the QR of ``A_eq^T`` at the end.
     """
     t_start = time.perf_counter()
@@ -309,8 +311,11 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
             status = "numerical"
             break
 
-        def newton(comp: np.ndarray, st: tuple = (H, cf, rd, ru, lam, s)) -> tuple:
-            return _newton(B, *st, comp, 1e-3 * tol * nq)
+        # far from the optimum one refinement of the dual equation is enough (measured on
+        # RBF D = 101: 34 -> 32-33 iterations, 15 % less time; legendre:13 unchanged at 20)
+        def newton(comp: np.ndarray, st: tuple = (H, cf, rd, ru, lam, s),
+                   n_refine: int = REFINE if merit < REFINE_FROM else 1) -> tuple:
+            return _newton(B, *st, comp, 1e-3 * tol * nq, n_refine)
 
         mu = gap / m
         dw, ds, dlam = newton(lam * s)
@@ -399,7 +404,7 @@ def dense_ipm(c: np.ndarray, A_eq: np.ndarray | None, b_eq: np.ndarray | None,
 
 def _newton(B: np.ndarray, H: np.ndarray, cf: tuple, rd: np.ndarray, ru: np.ndarray,
             lam: np.ndarray, s: np.ndarray, comp: np.ndarray,
-            res_tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            res_tol: float, refine: int = REFINE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newton direction of ``B^T dlam = -rd, B dw + ds = -ru, s dlam + lam ds = -comp``:
     eliminate ``ds``, ``dlam``, solve the normal equations with the factored ``H + delta I``,
     refined against the unregularised H and then against the dual equation itself (whose
@@ -411,7 +416,7 @@ def _newton(B: np.ndarray, H: np.ndarray, cf: tuple, rd: np.ndarray, ru: np.ndar
         dw = dw + sla.cho_solve(cf, r1 - blas.dsymv(1.0, H, dw, lower=0), check_finite=False)
     ds = -ru - B @ dw
     dlam = (-comp - lam * ds) / s
-    for _ in range(REFINE):
+    for _ in range(refine):
         res = -rd - B.T @ dlam
         if np.abs(res).max(initial=0.0) <= res_tol:
             break

@@ -34,6 +34,7 @@ rho' ~ 1 / |x - x_e|; measured: both make it infeasible for legendre:4 and legen
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -77,6 +78,8 @@ class LinearProgram:
         self._counts = {"eq": 0, "ub": 0}
         self.groups: list[RowGroup] = []
         self._objective: dict[str, np.ndarray] = {}
+        self._definitions: dict[str, dict[str, sp.csr_matrix]] = {}
+        self._definition_rows: list[RowGroup] = []
 
     def add_variables(self, name: str, size: int) -> slice:
         """Register a block of ``size`` variables; returns its slice in z."""
@@ -107,6 +110,92 @@ class LinearProgram:
         self._counts[kind] += r
         self.groups.append(RowGroup(name, kind, start, start + r, hint))
 
+    def add_definition(self, name: str, size: int, terms: dict[str, Any], group: str,
+                       hint: str = "") -> slice:
+        """Register variables defined by others: ``z[name] = sum_b terms[b] @ z[b]``.
+
+        They enter :meth:`matrices` as the equality rows ``z[name] - sum_b terms[b] z[b] = 0``
+        (group ``group``): an auxiliary form some solvers factor faster (Clarabel, the split
+        control bounds). :meth:`without_definitions` substitutes them away again.
+        """
+        for b in terms:
+            if b in self._definitions:
+                raise DensnavError(f"program: definition {name!r} refers to the defined block "
+                                   f"{b!r}")
+        s = self.add_variables(name, size)
+        eye = sp.identity(int(size), format="csr")
+        self.add_rows("eq", group, {name: eye, **{b: -sp.csr_matrix(T) for b, T in terms.items()}},
+                      np.zeros(int(size)), hint=hint)
+        self._definitions[name] = {b: sp.csr_matrix(T) for b, T in terms.items()}
+        self._definition_rows.append(self.groups[-1])
+        return s
+
+    @property
+    def definitions(self) -> dict[str, dict[str, sp.csr_matrix]]:
+        """Defined blocks (see :meth:`add_definition`): name -> {block: coefficient matrix}."""
+        return self._definitions
+
+    def row_groups(self, kind: str) -> list[tuple[RowGroup, list[tuple[slice, sp.csr_matrix]],
+                                                  np.ndarray]]:
+        """The ``kind`` ("eq" / "ub") row groups in order: (group, [(block slice, matrix)], rhs)."""
+        groups = [g for g in self.groups if g.kind == kind]
+        return [(g, parts, b) for g, (parts, b) in zip(groups, self._rows[kind], strict=True)]
+
+    def without_definitions(self) -> tuple[LinearProgram, Callable[[np.ndarray], np.ndarray]]:
+        """The same LP with every defined block substituted away, and the map back.
+
+        Returns ``(reduced, lift)``: ``reduced`` has the free blocks only (same names, same
+        order), every row and objective term on a defined block replaced by its definition,
+        and the definitions' own equality rows gone; ``lift(z_reduced)`` is the full z (the
+        defined blocks evaluated). Both LPs have the same feasible set and optimum up to this
+        map, so an optimality certificate of one is one for the other.
+        """
+        if not self._definitions:
+            return self, lambda z: np.asarray(z, dtype=float)
+        red = LinearProgram()
+        for name, s in self.blocks.items():
+            if name not in self._definitions:
+                red.add_variables(name, s.stop - s.start)
+        by_start = {s.start: name for name, s in self.blocks.items()}
+
+        def expanded(name: str) -> list[tuple[str, sp.csr_matrix | None]]:
+            """(free block, coefficient; None = itself) that block ``name`` stands for."""
+            return list(self._definitions[name].items()) if name in self._definitions \
+                else [(name, None)]
+
+        def substituted(parts: list[tuple[slice, sp.csr_matrix]]) -> dict[str, sp.csr_matrix]:
+            terms: dict[str, sp.csr_matrix] = {}
+            for s, Mb in parts:
+                for b, T in expanded(by_start[s.start]):
+                    add = Mb if T is None else sp.csr_matrix(Mb @ T)
+                    terms[b] = add if b not in terms else terms[b] + add
+            return terms
+
+        for kind in ("eq", "ub"):
+            for g, parts, b in self.row_groups(kind):
+                if any(g is d for d in self._definition_rows):
+                    continue
+                red.add_rows(kind, g.name, substituted(parts), b, hint=g.hint)
+        for name, v in self._objective.items():
+            for b, T in expanded(name):
+                red.set_objective(b, v if T is None else T.T @ v)
+        order = [(name, s, red.blocks.get(name)) for name, s in self.blocks.items()]
+        n_full = self.n_variables
+        defs = self._definitions
+
+        def lift(z: np.ndarray) -> np.ndarray:
+            z = np.asarray(z, dtype=float)
+            full = np.zeros(n_full)
+            for _, s, rs in order:
+                if rs is not None:
+                    full[s] = z[rs]
+            for name, terms in defs.items():
+                s = self.blocks[name]
+                full[s] = sum(T @ z[red.blocks[b]] for b, T in terms.items())
+            return full
+
+        return red, lift
+
     def set_objective(self, name: str, coefficients: np.ndarray) -> None:
         """Add ``coefficients . z[name]`` to the (maximised) objective."""
         self._objective[name] = self._objective.get(name, 0) + np.asarray(coefficients, float)
@@ -123,9 +212,8 @@ class LinearProgram:
             c[self.blocks[b]] += v
         out: dict[str, Any] = {"c": c}
         for kind in ("eq", "ub"):
-            names = [g for g in self.groups if g.kind == kind]
             mats, rhs = [], []
-            for g, (parts, b) in zip(names, self._rows[kind], strict=True):
+            for g, parts, b in self.row_groups(kind):
                 if g.name in drop:
                     continue
                 r = b.shape[0]
@@ -469,11 +557,10 @@ def build_program(
             if split_bounds:
                 eye = sp.identity(D, format="csr")
                 for sign, tag in ((1.0, "+"), (-1.0, "-")):
-                    aux = f"{blk.name}.s{j}{tag}"
-                    lp.add_variables(aux, D)
-                    lp.add_rows("eq", f"control bound {blk.name} u{j}{tag} split",
-                                {aux: eye, blk.name: -u_max[j] * eye, blk.bar(j): -sign * eye},
-                                np.zeros(D), hint=hint)
+                    aux = f"{blk.name}.s{j}{tag}"  # u_max rho +/- rho_bar_j, >= 0 on the grid
+                    lp.add_definition(aux, D, {blk.name: u_max[j] * eye, blk.bar(j): sign * eye},
+                                      group=f"control bound {blk.name} u{j}{tag} split",
+                                      hint=hint)
                     lp.add_rows("ub", f"control bound {blk.name} u{j}{tag}", {aux: -Phi},
                                 np.zeros(G.shape[0]), hint=hint)
                 continue

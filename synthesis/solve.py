@@ -21,7 +21,7 @@ from estimation.dictionaries import Dictionary, make_dictionary
 from estimation.operators import GeneratorOperators
 from synthesis.controller import DensityController
 from synthesis.problem import NavigationProblem
-from synthesis.program import NavigationProgram, build_program
+from synthesis.program import LinearProgram, NavigationProgram, build_program
 
 SOLVERS = ("highs", "clarabel", "osqp")
 DEFAULT_DICTIONARY = "legendre:8"
@@ -138,7 +138,7 @@ def _solve_matrices(mats: dict[str, Any], solver: str, *, ridge: float, verbose:
     return Solution(status, zval, obj, (t1 - t0) + max(0.0, wall - inner), wall, solver)
 
 
-def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str, *,
+def _solve_cutting(lp: LinearProgram, mats: dict[str, Any], solver: str, *,
                    drop: set[str] | None, verbose: bool, solver_options: dict[str, Any] | None,
                    feas_tol: float, max_rounds: int, trust_stalled: bool,
                    accept_ipm: bool = True) -> Solution | str:
@@ -156,7 +156,7 @@ def _solve_cutting(program: NavigationProgram, mats: dict[str, Any], solver: str
     t0 = time.perf_counter()
     if mats["A_ub"] is None or mats["A_ub"].shape[0] == 0:
         return "no inequality rows"
-    rows = DenseRowBlocks.from_program(program.lp, drop)
+    rows = DenseRowBlocks.from_program(lp, drop)
     A_eq = mats["A_eq"].toarray() if mats["A_eq"] is not None else None
     # the predictor fails fast (stall / divergence within a few iterations, or this budget:
     # a fraction of the expected full solve, ~1.2e-8 s x nonzeros x columns measured with
@@ -262,6 +262,9 @@ def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: f
         is optimal for the full-grid LP). ``"full"``: one solve with every row (osqp's QP
         always). Inconclusive fast paths fall back to the full solve, so statuses and
         infeasibility hints are the solver's; ``Solution.method`` says which path answered.
+        The fast paths run on the LP with its defined blocks substituted away
+        (:meth:`~synthesis.program.LinearProgram.without_definitions`: Clarabel's split
+        control bounds), the full solve on the LP as built; z is always the built LP's.
     feas_tol
         Largest violation of a full-grid row (relative to its largest coefficient) accepted at
         the returned point on the cutting path.
@@ -274,22 +277,31 @@ def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: f
     if method == "auto" and solver == "osqp":
         method = "full"
     t0 = time.perf_counter()
-    mats = program.lp.matrices(drop)
+    # the fast paths work on the LP with its defined blocks substituted away (the split
+    # control bounds Clarabel factors faster are the same rows on fewer variables there);
+    # the solver's full solve on the LP as built
+    lp_fast, lift = program.lp.without_definitions()
+    fast = lp_fast.matrices(drop)
     build = time.perf_counter() - t0
-    if method == "auto" and (mats["A_ub"] is None or mats["A_ub"].nnz < AUTO_CUTTING_NNZ):
+    if method == "auto" and (fast["A_ub"] is None or fast["A_ub"].nnz < AUTO_CUTTING_NNZ):
         method = "full"
     if method in ("auto", "cutting") and solver != "osqp":
-        sol = _solve_cutting(program, mats, solver, drop=drop, verbose=verbose,
+        sol = _solve_cutting(lp_fast, fast, solver, drop=drop, verbose=verbose,
                              solver_options=solver_options, feas_tol=feas_tol,
                              max_rounds=max_rounds, trust_stalled=method == "cutting",
                              accept_ipm=method == "auto")
         if isinstance(sol, Solution):
             sol.compile_seconds += build
+            if sol.z is not None:  # same objective value: the definitions are exact
+                sol.z = lift(sol.z)
             return sol
         reason = sol
         fallback = time.perf_counter() - t0 - build
     else:
         fallback, reason = 0.0, ""
+    t1 = time.perf_counter()
+    mats = fast if lp_fast is program.lp else program.lp.matrices(drop)
+    build += time.perf_counter() - t1
     sol = _solve_matrices(mats, solver, ridge=ridge, verbose=verbose,
                           solver_options=solver_options)
     sol.compile_seconds += build

@@ -161,6 +161,54 @@ def test_thin_feasible_set_is_solved_by_crossover(problem):
     _assert_full_feasible(prog, auto.z, 1e-8)
 
 
+def test_split_form_reduces_to_the_plain_form(problem):
+    """The split control bounds (defined blocks s = u_max rho +/- rho_bar) substituted away
+    give the plain program's LP: the same rows (up to order), the same objective, and the
+    lifted point satisfies the definitions exactly."""
+    split = _program(problem, "legendre:8", split_bounds=True)
+    plain = _program(problem, "legendre:8", split_bounds=False)
+    assert split.lp.definitions and not plain.lp.definitions
+    red, lift = split.lp.without_definitions()
+    assert list(red.blocks) == list(plain.lp.blocks)
+    mr, mp, ms = red.matrices(), plain.lp.matrices(), split.lp.matrices()
+    np.testing.assert_array_equal(mr["c"], mp["c"])
+    z = np.random.default_rng(3).standard_normal(red.n_variables)
+    for kind in ("eq", "ub"):
+        assert mr[f"A_{kind}"].shape == mp[f"A_{kind}"].shape
+        np.testing.assert_allclose(np.sort(mr[f"A_{kind}"] @ z), np.sort(mp[f"A_{kind}"] @ z),
+                                   rtol=0, atol=1e-12 * np.abs(mp[f"A_{kind}"]).max())
+    zf = lift(z)
+    assert ms["c"] @ zf == pytest.approx(mr["c"] @ z, rel=1e-14)
+    # the definition rows hold to rounding at the lifted point; the others are the reduced
+    # LP's rows, in the same order
+    resid = ms["A_eq"] @ zf - ms["b_eq"]
+    is_def = np.zeros(resid.shape[0], dtype=bool)
+    for g in split.lp.groups:
+        if g.kind == "eq" and g.name.endswith("split"):
+            is_def[g.start:g.stop] = True
+    assert is_def.sum() == 4 * split.dictionary.n_features  # 2 inputs x (+, -)
+    assert np.abs(resid[is_def]).max() <= 1e-13 * (1 + np.abs(zf).max())
+    np.testing.assert_allclose(resid[~is_def], mr["A_eq"] @ z - mr["b_eq"], rtol=0,
+                               atol=1e-12 * (1 + np.abs(resid).max()))
+    np.testing.assert_allclose(np.sort(ms["A_ub"] @ zf), np.sort(mr["A_ub"] @ z), rtol=0,
+                               atol=1e-12 * (1 + np.abs(mr["A_ub"] @ z).max()))
+
+
+def test_clarabel_split_form_takes_the_fast_path(problem):
+    """RBF D = 101 in Clarabel's split form: the dense IPM (on the substituted LP) answers
+    with a verified certificate (it used to stall there and fall back to a 7 s full solve),
+    at the optimum of the full HiGHS solve, with every row of the split LP satisfied."""
+    prog = _program(problem, "ortho:rbf:grid=10,width=0.25", split_bounds=True)
+    auto = solve_program(prog, "clarabel")
+    assert auto.status == "optimal" and auto.method.startswith("dense-ipm")
+    assert auto.method.endswith("(verified)")
+    plain = _program(problem, "ortho:rbf:grid=10,width=0.25")
+    full = solve_program(plain, "highs", method="full")
+    assert auto.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
+    assert auto.z.shape == (prog.lp.n_variables,)
+    _assert_full_feasible(prog, auto.z, 1e-8)
+
+
 def _unit_rows(A, b):
     nrm = np.linalg.norm(A, axis=1)
     return A / nrm[:, None], b / nrm
