@@ -105,38 +105,6 @@ def _attr(obj: Any, *names: str) -> Any:
     return None
 
 
-def _region_distance(region: Any, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Penetration depth ``max(0, margin-free inside depth)`` and its gradient, (N,), (N, n)."""
-    kind = _attr(region, "kind")
-    N, n = X.shape
-    grad = np.zeros((N, n))
-    if kind == "disk" or kind == "ball":
-        c = np.asarray(_attr(region, "center", "centre"), dtype=float)
-        r = float(_attr(region, "radius"))
-        k = c.shape[0]
-        d = X[:, :k] - c
-        nrm = np.sqrt(np.einsum("ij,ij->i", d, d)) + 1e-12
-        depth = r - nrm
-        grad[:, :k] = -d / nrm[:, None]
-        return depth, grad
-    if kind == "box":
-        lo = np.asarray(_attr(region, "lo"), dtype=float)
-        hi = np.asarray(_attr(region, "hi"), dtype=float)
-        k = lo.shape[0]
-        Y = X[:, :k]
-        to_lo, to_hi = Y - lo, hi - Y  # inside: both positive
-        gaps = np.concatenate([to_lo, to_hi], axis=1)  # (N, 2k)
-        j = np.argmin(gaps, axis=1)
-        depth = gaps[np.arange(N), j]
-        sign = np.where(j < k, 1.0, -1.0)
-        grad[np.arange(N), j % k] = sign
-        return depth, grad
-    raise DensnavError(
-        f"reference: unsafe region {getattr(region, 'name', region)!r} of kind {kind!r} has no "
-        "distance function (disk and box are supported)"
-    )
-
-
 # --------------------------------------------------------------------------- dynamics
 
 
@@ -571,10 +539,7 @@ def _free_segments(A: np.ndarray, B: np.ndarray, hard: list[Any], grow: float,
     flat = P.reshape(-1, A.shape[1])
     hit = np.zeros(flat.shape[0], dtype=bool)
     for reg in hard:
-        try:
-            hit |= np.asarray(reg.contains(flat, grow))
-        except TypeError:
-            hit |= np.asarray(reg.contains(flat))
+        hit |= reg.contains(flat, grow)
     return ~hit.reshape(A.shape[0], B.shape[0], samples).any(axis=2)
 
 
@@ -585,10 +550,7 @@ def _visibility_start(X0: np.ndarray, peak: np.ndarray, box: Any, hard: list[Any
     V = box.grid(per_dim)
     ok = np.ones(V.shape[0], dtype=bool)
     for reg in hard:
-        try:
-            ok &= ~np.asarray(reg.contains(V, 2 * grow))
-        except TypeError:
-            ok &= ~np.asarray(reg.contains(V))
+        ok &= ~reg.contains(V, 2 * grow)
     V = V[ok]
     R = X0.shape[0]
 
@@ -657,7 +619,7 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
         val = pw * ((up**2).sum(1) + (dn**2).sum(1))
         g += 2 * pw[:, None] * (up - dn)
         for reg in hard:
-            depth, dg = _region_distance(reg, flat)
+            depth, dg = reg.depth(flat)
             v = np.maximum(depth + margin, 0.0)
             val += pw * v**2
             g += 2 * (pw * v)[:, None] * dg

@@ -2,8 +2,9 @@
 
 ``gamma = 0`` is a hard constraint (rho = 0 on grid points of X_a plus int_{X_a} rho <= 0);
 ``gamma > 0`` bounds the occupation int_{X_a} rho <= gamma (probabilistic safety). Each region
-provides ``contains(X)``, ``points(box)`` (extra points inside the region for the pointwise
-constraint) and ``quadrature(box)`` (a rule for int_{X_a cap box}).
+provides ``contains(X)``, ``depth(X)`` (penetration depth and its gradient), ``points(box)``
+(extra points inside the region for the pointwise constraint) and ``quadrature(box)`` (a rule
+for int_{X_a cap box}).
 """
 
 from __future__ import annotations
@@ -34,6 +35,12 @@ class Region:
     def contains(self, X: np.ndarray, grow: float = 0.0) -> np.ndarray:
         raise NotImplementedError
 
+    def depth(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Penetration depth (N,) of the rows of X (positive inside, minus the distance to
+        the boundary outside, for a disk; the smallest gap to a face, for a box) and its
+        gradient (N, n). Only the region's own leading coordinates of X are read."""
+        raise NotImplementedError
+
     def points(self, box: Box, per_dim: int = 9) -> np.ndarray:
         """A small grid of points inside the (grown) region and the domain."""
         sub = self.bounding_box(box, self.margin)
@@ -62,6 +69,14 @@ class DiskRegion(Region):
     def contains(self, X, grow=0.0):
         X = as_rows(X, self.center.shape[0], f"unsafe {self.name}")
         return np.sum((X - self.center) ** 2, axis=1) <= (self.radius + grow) ** 2
+
+    def depth(self, X):
+        k = self.center.shape[0]
+        d = np.asarray(X, dtype=float)[:, :k] - self.center
+        nrm = np.sqrt(np.einsum("ij,ij->i", d, d)) + 1e-12
+        grad = np.zeros(np.shape(X))
+        grad[:, :k] = -d / nrm[:, None]
+        return self.radius - nrm, grad
 
     def bounding_box(self, box, grow=0.0):
         r = self.radius + grow
@@ -94,6 +109,16 @@ class BoxRegion(Region):
     def contains(self, X, grow=0.0):
         X = as_rows(X, self.lo.shape[0], f"unsafe {self.name}")
         return np.all((X >= self.lo - grow) & (X <= self.hi + grow), axis=1)
+
+    def depth(self, X):
+        k = self.lo.shape[0]
+        Y = np.asarray(X, dtype=float)[:, :k]
+        gaps = np.concatenate([Y - self.lo, self.hi - Y], axis=1)  # inside: all positive
+        j = np.argmin(gaps, axis=1)
+        rows = np.arange(Y.shape[0])
+        grad = np.zeros(np.shape(X))
+        grad[rows, j % k] = np.where(j < k, 1.0, -1.0)
+        return gaps[rows, j], grad
 
     def bounding_box(self, box, grow=0.0):
         lo = np.maximum(box.lo_array, self.lo - grow)

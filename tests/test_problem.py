@@ -113,6 +113,32 @@ def test_objective_density_and_regions():
     assert p.stabilization == {"kind": "none"}
 
 
+def test_region_depth_is_the_signed_gap_and_its_gradient():
+    """depth(X): positive inside, the distance to the boundary (disk: r - |x - c|; box: the
+    smallest gap to a face), sign-consistent with contains(), gradient = finite differences."""
+    d = wide_dict()
+    d["unsafe"] = [{"kind": "disk", "center": [-0.4, -0.5], "radius": 0.3, "gamma": 0.0},
+                   {"kind": "box", "lo": [-0.9, 0.2], "hi": [-0.5, 0.6], "gamma": 0.0}]
+    disk, box = NavigationProblem.from_dict(d).unsafe
+    depth, grad = disk.depth(np.array([[-0.4, -0.35], [0.1, -0.5]]))
+    np.testing.assert_allclose(depth, [0.15, -0.2], atol=1e-11)
+    np.testing.assert_allclose(grad, [[0.0, -1.0], [-1.0, 0.0]], atol=1e-11)
+    depth, grad = box.depth(np.array([[-0.8, 0.45], [-0.7, 0.9]]))
+    np.testing.assert_allclose(depth, [0.1, -0.3])
+    np.testing.assert_allclose(grad, [[1.0, 0.0], [0.0, -1.0]])
+    X = np.random.default_rng(5).uniform(-1, 1, (400, 2))
+    h = 1e-6
+    for reg in (disk, box):
+        depth, grad = reg.depth(X)
+        np.testing.assert_array_equal(depth >= 0, reg.contains(X))
+        for k in range(2):
+            e = np.zeros(2)
+            e[k] = h
+            fd = (reg.depth(X + e)[0] - reg.depth(X - e)[0]) / (2 * h)
+            smooth = np.abs(fd - grad[:, k]) < 1e-5  # box: kinks where two gaps tie
+            assert smooth.mean() > 0.97
+
+
 def _bad(mutate, match):
     d = wide_dict()
     mutate(d)
