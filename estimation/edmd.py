@@ -171,9 +171,15 @@ def solve_generators(
 
 
 def check_samples(
-    dictionary: Dictionary, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray | None, who: str
+    dictionary: Dictionary,
+    X: np.ndarray,
+    U: np.ndarray,
+    Xdot: np.ndarray | None,
+    who: str,
+    finite: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Validate shapes and finiteness; return float arrays."""
+    """Validate shapes and, if ``finite``, that the rows hold no NaN/Inf (else the caller checks
+    them later); return float arrays."""
     X = np.asarray(X, dtype=float)
     U = np.asarray(U, dtype=float)
     if X.ndim != 2:
@@ -185,13 +191,15 @@ def check_samples(
         )
     if U.ndim != 2 or U.shape[0] != X.shape[0]:
         raise DensnavError(f"{who}: u must be (N, m) with N = {X.shape[0]}, got shape {U.shape}")
-    check_finite("x", X, who)
-    check_finite("u", U, who)
+    if finite:
+        check_finite("x", X, who)
+        check_finite("u", U, who)
     if Xdot is not None:
         Xdot = np.asarray(Xdot, dtype=float)
         if Xdot.shape != X.shape:
             raise DensnavError(f"{who}: xdot must have the shape of x {X.shape}, got {Xdot.shape}")
-        check_finite("xdot", Xdot, who)
+        if finite:
+            check_finite("xdot", Xdot, who)
     return X, U, Xdot
 
 
@@ -393,22 +401,31 @@ class GeneratorEDMD:
         episode_ends: np.ndarray | None,
         dt: float | None,
         attrs: dict[str, Any] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        X, U, Xdot = check_samples(self.dictionary_, X, U, Xdot, "GeneratorEDMD")
-        if not uses_finite_differences(self.derivatives, Xdot is not None):
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str | None]:
+        """The regression samples, and the ``check`` argument of the accumulator's ``update``.
+
+        Given xdot, the moment engine checks its sums for NaN/Inf after the fact instead of the
+        rows (``check`` names the caller; the error is as informative, and a rejected update
+        leaves the statistics intact). Otherwise the rows are checked here (``check`` None):
+        finite differences drop rows, and a bad dropped row must still fail."""
+        use_fd = uses_finite_differences(self.derivatives, Xdot is not None)
+        defer = not use_fd and self._acc is not None and self._acc.method == "moments"
+        who = "GeneratorEDMD"
+        X, U, Xdot = check_samples(self.dictionary_, X, U, Xdot, who, finite=not defer)
+        if not use_fd:
             if Xdot is None:
                 raise DensnavError(
                     "GeneratorEDMD: derivatives='xdot' but no xdot given (use "
                     "derivatives='finite_difference' with dt and episode_ends)"
                 )
             self.derivatives_ = "xdot"
-            return X, U, Xdot
+            return X, U, Xdot, who if defer else None
         if dt is None:
             raise DensnavError("GeneratorEDMD: finite differences need dt")
         ends = np.asarray([X.shape[0]] if episode_ends is None else episode_ends, dtype=np.int64)
         scheme = pick_difference(attrs, self.difference)
         self.derivatives_ = scheme
-        return finite_differences(X, U, ends, float(dt), scheme)
+        return (*finite_differences(X, U, ends, float(dt), scheme), None)
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(
@@ -453,12 +470,12 @@ class GeneratorEDMD:
         if getattr(self, "_acc", None) is None:
             U_arr = np.asarray(U)
             self._start(self.resolve_dictionary(), U_arr.shape[1] if U_arr.ndim == 2 else 0)
-        Xs, Us, Xd = self._samples(X, U, Xdot, episode_ends, dt, attrs)
+        Xs, Us, Xd, check = self._samples(X, U, Xdot, episode_ends, dt, attrs)
         if Us.shape[1] != self._acc.n_inputs:
             raise DensnavError(
                 f"GeneratorEDMD: u has {Us.shape[1]} columns, earlier data had {self._acc.n_inputs}"
             )
-        self._acc.update(Xs, Us, Xd)
+        self._acc.update(Xs, Us, Xd, check=check)
         return self._solve()
 
     def fit_dataset(
@@ -489,11 +506,11 @@ class GeneratorEDMD:
                 "'finite_difference' (or 'auto')"
             )
         for x, u, xd, ids in dataset_chunks(dataset, self.chunk_rows, keep, self.progress):
-            Xs, Us, Xd = self._samples(
+            Xs, Us, Xd, check = self._samples(
                 x, u, None if use_fd else xd, episode_ends_from_ids(ids), dataset.dt,
                 dataset.attrs,
             )
-            self._acc.update(Xs, Us, Xd)
+            self._acc.update(Xs, Us, Xd, check=check)
         return self._solve()
 
     def fit_statistics(self, stats: SufficientStatistics, dictionary: Dictionary) -> GeneratorEDMD:

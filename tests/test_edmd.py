@@ -228,6 +228,43 @@ def test_nan_and_dimension_mismatch():
         GeneratorEDMD(d).fit(np.zeros((300, 2)), U, np.zeros((300, 3)))
 
 
+@pytest.mark.parametrize("method", ["moments", "direct"])
+@pytest.mark.parametrize(("name", "value"), [("u", np.nan), ("x", np.inf), ("xdot", -np.inf)])
+def test_bad_rows_in_partial_fit_leave_the_statistics_intact(method, name, value):
+    """The moment engine checks its sums instead of the rows (NaN/Inf anywhere make them
+    non-finite); a rejected update must name the array and the first bad row, like the row
+    check, and leave the statistics of the earlier updates exactly as they were."""
+    rng = np.random.default_rng(8)
+    d = make_dictionary("legendre:3", BOX)
+    X, U = uniform_samples(rng, 400)
+    est = GeneratorEDMD(d, method=method).fit(X[:200], U[:200], U[:200])
+    assert est.method_ == method
+    before = est.statistics_
+    rows = {"x": X[200:].copy(), "u": U[200:].copy(), "xdot": U[200:].copy()}
+    good = rows[name][123, 1]
+    rows[name][123, 1] = value
+    rows[name][150, 0] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning on the way either
+        with pytest.raises(
+            DensnavError, match=rf"^GeneratorEDMD: {name} holds NaN or Inf \(first at row 123\)$"
+        ):
+            est.partial_fit(rows["x"], rows["u"], rows["xdot"])
+    est.partial_fit(X[:0], U[:0], U[:0])  # re-solve from the statistics as they are now
+    after = est.statistics_
+    assert after.n_samples == before.n_samples == 200
+    for key in ("G", "H", "Hx", "sum_u", "sum_uu"):
+        assert np.array_equal(getattr(after, key), getattr(before, key)), key
+    rows[name][123, 1] = good  # the estimator carries on: clean rows give the full fit
+    rows[name][150, 0] = {"x": X, "u": U, "xdot": U}[name][350, 0]
+    est.partial_fit(rows["x"], rows["u"], rows["xdot"])
+    ref = GeneratorEDMD(d, method=method).fit(X, U, U)
+    G, G_ref = est.statistics_.G, ref.statistics_.G
+    # two updates instead of one: the same sums in another order (rounding only)
+    np.testing.assert_allclose(G, G_ref, rtol=0, atol=1e-12 * np.abs(G_ref).max())
+    np.testing.assert_allclose(est.generators_, ref.generators_, rtol=0, atol=1e-9)
+
+
 def test_no_xdot_and_short_episodes():
     d = make_dictionary("legendre:3", BOX)
     X, U = uniform_samples(np.random.default_rng(7), 30)
