@@ -18,7 +18,8 @@ Root attributes: ``schema = "densnav.trajectories"``, ``schema_version = 1``, ``
 Crash safety: the writer appends data rows BEFORE the episode ends that commit them, and zarr's
 local store writes every file atomically, so a store killed mid-write opens and holds every
 episode whose end was recorded; rows past ``episode_ends[-1]`` are an uncommitted tail and are
-ignored.
+ignored, and so are trailing zero entries of ``episode_ends`` in a store that is not
+``complete`` (the array was grown, the killed writer never wrote the new ends into it).
 """
 
 from __future__ import annotations
@@ -154,6 +155,8 @@ class TrajectoryDataset:
                 f"dtype {ends_arr.dtype}"
             )
         ends = np.asarray(ends_arr[:], dtype=np.int64)
+        if attrs.get("status") != "complete":
+            ends = _committed_ends(ends)
         if ends.size:
             steps = np.diff(np.concatenate([[0], ends]))
             if np.any(steps <= 0):
@@ -369,6 +372,18 @@ class TrajectoryDataset:
 
 
 # ============================================================================ writing
+def _committed_ends(ends: np.ndarray) -> np.ndarray:
+    """The episode ends a writer committed: a trailing run of zeros is dropped.
+
+    The writer grows ``meta/episode_ends`` (a metadata write) before it writes the new ends
+    (a chunk write); a writer killed between the two leaves entries that read as the fill
+    value 0, which no committed end can be (ends are positive). Only for stores that are not
+    ``complete``.
+    """
+    nonzero = np.flatnonzero(ends != 0)
+    return ends[: int(nonzero[-1]) + 1 if nonzero.size else 0]
+
+
 def prepare_output(path: str | Path, overwrite: bool) -> Path:
     """Check that ``path`` may receive a new dataset; remove an old store when ``overwrite``.
 

@@ -137,6 +137,24 @@ def test_uncommitted_tail_is_ignored(store):
     assert ds.n_samples == n and ds.x.shape == (n, 2)
 
 
+def test_grown_but_unwritten_episode_ends_are_ignored(store):
+    """A writer killed between growing meta/episode_ends and writing the new ends into it (two
+    files) leaves entries that read as the fill value 0: the store opens with the episodes
+    committed before; a complete store with such entries is invalid."""
+    path, eps = store
+    g = zarr.open_group(str(path), mode="r+")
+    ends = g["meta/episode_ends"][:]
+    g["data/x"].resize((ends[-1] + 9, 2))  # the data rows of the lost episodes may be there
+    g["meta/episode_ends"].resize((ends.size + 3,))
+    assert np.array_equal(g["meta/episode_ends"][:], np.concatenate([ends, [0, 0, 0]]))
+    with pytest.raises(DensnavError, match="strictly increasing and positive"):
+        TrajectoryDataset.open(path)  # status complete: not a crash, a corrupt store
+    g.attrs["status"] = "writing"
+    ds = TrajectoryDataset.open(path)
+    assert ds.n_episodes == ends.size and np.array_equal(ds.episode_ends, ends)
+    np.testing.assert_array_equal(ds.episode(len(eps) - 1)["x"], eps[-1]["x"])
+
+
 # ------------------------------------------------------------------ invalid stores
 def _corrupt(path, how):
     g = zarr.open_group(str(path), mode="r+")
