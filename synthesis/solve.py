@@ -280,7 +280,7 @@ def solve_program(program: NavigationProgram, solver: str = "highs", *, ridge: f
     # the fast paths work on the LP with its defined blocks substituted away (the split
     # control bounds Clarabel factors faster are the same rows on fewer variables there);
     # the solver's full solve on the LP as built
-    lp_fast, lift = program.lp.without_definitions()
+    lp_fast, lift = program.lp.without_definitions() if method != "full" else (program.lp, None)
     fast = lp_fast.matrices(drop)
     build = time.perf_counter() - t0
     if method == "auto" and (fast["A_ub"] is None or fast["A_ub"].nnz < AUTO_CUTTING_NNZ):
