@@ -50,6 +50,10 @@ class Region:
     def bounding_box(self, box: Box, grow: float = 0.0) -> Box:
         raise NotImplementedError
 
+    def intersects_boxes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Whether the closed region meets each closed box ``[lo_k, hi_k]`` (rows of (N, n))."""
+        raise NotImplementedError
+
     def quadrature(self, box: Box, nodes: int = 40) -> Quadrature:
         """Gauss rule on the bounding box, masked to the region (default)."""
         q = box_quadrature(self.bounding_box(box), nodes)
@@ -77,6 +81,10 @@ class DiskRegion(Region):
         grad = np.zeros(np.shape(X))
         grad[:, :k] = -d / nrm[:, None]
         return self.radius - nrm, grad
+
+    def intersects_boxes(self, lo, hi):
+        nearest = np.clip(self.center, lo, hi)  # the box's point closest to the centre
+        return np.sum((nearest - self.center) ** 2, axis=1) <= self.radius ** 2
 
     def bounding_box(self, box, grow=0.0):
         r = self.radius + grow
@@ -119,6 +127,9 @@ class BoxRegion(Region):
         grad = np.zeros(np.shape(X))
         grad[rows, j % k] = np.where(j < k, 1.0, -1.0)
         return gaps[rows, j], grad
+
+    def intersects_boxes(self, lo, hi):
+        return np.all((lo <= self.hi) & (hi >= self.lo), axis=1)
 
     def bounding_box(self, box, grow=0.0):
         lo = np.maximum(box.lo_array, self.lo - grow)

@@ -1,0 +1,173 @@
+"""The chain program's feedback u(x): a control per cell, read in the continuum by interpolation.
+
+The controller holds the grid, the control of every cell (the mean of its atoms under the
+optimal policy: ``u = sum_k y_k u_k / rho`` where the optimal occupancy visits the cell, the
+greedy policy of the value function elsewhere, an escape towards admissible cells on blocked
+cells), the value function V and the occupancy rho. In the continuum the control is read
+
+* ``"cell"``: piecewise constant, the control of the cell holding x;
+* ``"multilinear"``: interpolated multilinearly between the cell centres, except on the cells
+  marked ``exact`` (those where one held control could reach a hard set: their admissible
+  controls were checked for the cell, not for blends), which read their own control;
+
+and saturated at u_max. A sampled controller (``hold`` > 0, the control period it was
+synthesised for) lands on the parking cells instead of jumping over them
+(:mod:`synthesis.chain.landing`). The artifact kind is ``"chain_controller"``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+
+from densnav_data.artifact import read_artifact, write_artifact
+from densnav_data.errors import DensnavError
+from densnav_data.provenance import provenance as make_provenance
+from synthesis.chain.grid import CellGrid
+from synthesis.chain.landing import Landing
+
+KIND = "chain_controller"
+INTERPOLATIONS = ("cell", "multilinear")
+
+
+class ChainController:
+    """Feedback ``u(x)`` read from per-cell controls (see the module docstring).
+
+    Parameters
+    ----------
+    grid
+        The cells.
+    controls
+        (N, m) control per cell.
+    u_max
+        (m,) saturation bound.
+    value, occupancy
+        (N,) value function and optimal occupancy (NaN on blocked cells).
+    interpolation
+        ``"cell"`` or ``"multilinear"``.
+    problem, objective_predicted, provenance, info
+        What the controller was synthesised for and how (recorded in the artifact).
+    """
+
+    def __init__(self, grid: CellGrid, controls: np.ndarray, u_max: np.ndarray, *,
+                 value: np.ndarray | None = None, occupancy: np.ndarray | None = None,
+                 interpolation: str = "multilinear", exact: np.ndarray | None = None,
+                 landing: Landing | None = None, problem: dict[str, Any] | None = None,
+                 objective_predicted: float | None = None,
+                 provenance: dict[str, Any] | None = None,
+                 info: dict[str, Any] | None = None) -> None:
+        self.grid = grid
+        U = np.asarray(controls, dtype=float)
+        if U.ndim != 2 or U.shape[0] != grid.n_cells:
+            raise DensnavError(f"chain controller: controls of shape {U.shape} do not fit a grid "
+                               f"of {grid.n_cells} cells")
+        if not np.all(np.isfinite(U)):
+            raise DensnavError("chain controller: controls hold NaN or Inf")
+        self.controls = U
+        self.n_inputs = U.shape[1]
+        um = np.broadcast_to(np.asarray(u_max, dtype=float).reshape(-1), (self.n_inputs,)).copy()
+        if np.any(~(um > 0)):
+            raise DensnavError(f"chain controller: u_max must be > 0, got {u_max}")
+        self.u_max_vector = um
+        self.u_max = float(um[0]) if np.all(um == um[0]) else um
+        if interpolation not in INTERPOLATIONS:
+            raise DensnavError(f"chain controller: interpolation must be one of "
+                               f"{INTERPOLATIONS}, got {interpolation!r}")
+        self.interpolation = interpolation
+        N = grid.n_cells
+        self.value = np.full(N, np.nan) if value is None else np.asarray(value, dtype=float)
+        self.occupancy = (np.full(N, np.nan) if occupancy is None
+                          else np.asarray(occupancy, dtype=float))
+        self.exact = (np.zeros(N, dtype=bool) if exact is None
+                      else np.asarray(exact, dtype=bool).reshape(N))
+        self.landing = landing
+        self.problem = dict(problem or {})
+        self.objective_predicted = (None if objective_predicted is None
+                                    else float(objective_predicted))
+        self.provenance = dict(provenance or {})
+        self.info = dict(info or {})
+        self._interp = RegularGridInterpolator(
+            grid.axes(), U.reshape(*grid.shape, self.n_inputs), method="linear",
+            bounds_error=False, fill_value=None)
+
+    @property
+    def n_dims(self) -> int:
+        return self.grid.n_dims
+
+    def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
+        """u at the rows of X (N, n) -> (N, m); ``t`` is ignored (time-invariant feedback)."""
+        X = np.asarray(X, dtype=float)
+        single = X.ndim == 1
+        X = np.atleast_2d(X)
+        if X.shape[1] != self.n_dims:
+            raise DensnavError(f"chain controller: states of shape {X.shape}, expected "
+                               f"(N, {self.n_dims})")
+        if not np.all(np.isfinite(X)):
+            raise DensnavError("chain controller: state holds NaN or Inf")
+        cell = self.grid.cell_of(X)
+        U = self.controls[cell]
+        if self.interpolation == "multilinear":
+            blend = ~self.exact[cell]
+            lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
+            U[blend] = self._interp(np.clip(X[blend], lo, hi))
+        if self.landing is not None:
+            free = np.flatnonzero(~self.exact[cell] & np.isfinite(self.value[cell]))
+            if free.size:
+                L, lands = self.landing.controls(X[free], self.value[cell[free]], self.grid,
+                                                 self.u_max_vector)
+                U[free[lands]] = L[lands]
+        U = np.clip(U, -self.u_max_vector, self.u_max_vector)
+        return U[0] if single else U
+
+    def with_interpolation(self, interpolation: str) -> ChainController:
+        """The same controller read with another interpolation."""
+        return ChainController(self.grid, self.controls, self.u_max_vector, value=self.value,
+                               occupancy=self.occupancy, interpolation=interpolation,
+                               exact=self.exact, landing=self.landing, problem=self.problem,
+                               objective_predicted=self.objective_predicted,
+                               provenance=self.provenance, info=self.info)
+
+    # ------------------------------------------------------------------ artifact
+    def save(self, path: str | os.PathLike, overwrite: bool = True) -> Path:
+        """Write the controller artifact (kind ``"chain_controller"``)."""
+        header = {
+            "grid": self.grid.to_dict(),
+            "interpolation": self.interpolation,
+            "hold": None if self.landing is None else self.landing.hold,
+            "u_max": self.u_max_vector.tolist(),
+            "n_inputs": self.n_inputs,
+            "problem": self.problem,
+            "objective_predicted": self.objective_predicted,
+            "provenance": self.provenance or make_provenance(),
+            "info": self.info,
+        }
+        arrays = {"controls": self.controls, "value": self.value, "occupancy": self.occupancy,
+                  "exact": self.exact.astype(np.uint8)}
+        if self.landing is not None:
+            arrays |= self.landing.to_arrays()
+        return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ChainController:
+        """Read a controller artifact written by :meth:`save`."""
+        art = read_artifact(path, KIND)
+        h = art.header
+        try:
+            grid = CellGrid.from_dict(h["grid"])
+            return cls(grid, art.array("controls"), np.asarray(h["u_max"], dtype=float),
+                       value=art.array("value"), occupancy=art.array("occupancy"),
+                       interpolation=str(h["interpolation"]), exact=art.array("exact"),
+                       landing=Landing.from_arrays(art.arrays, h.get("hold") or 0.0),
+                       problem=h.get("problem"),
+                       objective_predicted=h.get("objective_predicted"),
+                       provenance=h.get("provenance"), info=h.get("info"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DensnavError(f"{path}: chain controller header is invalid ({exc})") from exc
+
+    def __repr__(self) -> str:
+        return (f"ChainController({'x'.join(map(str, self.grid.shape))} cells, "
+                f"m={self.n_inputs}, {self.interpolation}, J_pred={self.objective_predicted})")
