@@ -130,16 +130,16 @@ def hold_action_mask(regions: list[Any], fields: Any, grid: CellGrid, rates: Any
     """(len(cells), A): the joint actions whose sweep over one held period, from anywhere in
     the cell, misses every hard set. The sweep moves the cell by ``s * v * hold``,
     ``s in [0, 1]``, with v the velocity at the cell centre under the action; it is covered by
-    the cell's translates at equally spaced s, each grown by half the spacing."""
+    the bounding boxes of the cell's translates over consecutive pieces of ``[0, 1]``."""
     n = grid.n_dims
     D = _action_velocities(fields, grid, rates, cells) * hold  # (C, A, n) travel in one period
     steps = int(np.ceil(np.max(np.abs(D) / grid.h, initial=0.0))) + 1
     lo0, hi0 = cell_boxes(grid, cells)
     ok = np.ones(D.shape[:2], dtype=bool)
-    grow = np.abs(D) / (2 * steps)
-    for s in np.linspace(0.0, 1.0, steps + 1):
-        lo = (lo0[:, None, :] + s * D - grow).reshape(-1, n)
-        hi = (hi0[:, None, :] + s * D + grow).reshape(-1, n)
+    s = np.linspace(0.0, 1.0, steps + 1)
+    for a, b in zip(s[:-1], s[1:], strict=True):
+        lo = (lo0[:, None, :] + np.minimum(a * D, b * D)).reshape(-1, n)
+        hi = (hi0[:, None, :] + np.maximum(a * D, b * D)).reshape(-1, n)
         for region in regions:
             ok &= ~np.asarray(region.intersects_boxes(lo, hi)).reshape(ok.shape)
     return ok

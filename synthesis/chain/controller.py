@@ -11,8 +11,9 @@ cells), the value function V and the occupancy rho. In the continuum the control
   controls were checked for the cell, not for blends), which read their own control;
 
 and saturated at u_max. A sampled controller (``hold`` > 0, the control period it was
-synthesised for) lands on the parking cells instead of jumping over them
-(:mod:`synthesis.chain.landing`). The artifact kind is ``"chain_controller"``.
+synthesised for) holds, near hard sets and parking cells, the control whose end point after
+one period is best for V (:mod:`synthesis.chain.lookahead`). The artifact kind is
+``"chain_controller"``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from densnav_data.artifact import read_artifact, write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance as make_provenance
 from synthesis.chain.grid import CellGrid
-from synthesis.chain.landing import Landing
+from synthesis.chain.lookahead import Lookahead
 
 KIND = "chain_controller"
 INTERPOLATIONS = ("cell", "multilinear")
@@ -56,7 +57,7 @@ class ChainController:
     def __init__(self, grid: CellGrid, controls: np.ndarray, u_max: np.ndarray, *,
                  value: np.ndarray | None = None, occupancy: np.ndarray | None = None,
                  interpolation: str = "multilinear", exact: np.ndarray | None = None,
-                 landing: Landing | None = None, problem: dict[str, Any] | None = None,
+                 lookahead: Lookahead | None = None, problem: dict[str, Any] | None = None,
                  objective_predicted: float | None = None,
                  provenance: dict[str, Any] | None = None,
                  info: dict[str, Any] | None = None) -> None:
@@ -84,7 +85,7 @@ class ChainController:
                           else np.asarray(occupancy, dtype=float))
         self.exact = (np.zeros(N, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(N))
-        self.landing = landing
+        self.lookahead = lookahead
         self.problem = dict(problem or {})
         self.objective_predicted = (None if objective_predicted is None
                                     else float(objective_predicted))
@@ -114,12 +115,12 @@ class ChainController:
             blend = ~self.exact[cell]
             lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
             U[blend] = self._interp(np.clip(X[blend], lo, hi))
-        if self.landing is not None:
-            free = np.flatnonzero(~self.exact[cell] & np.isfinite(self.value[cell]))
-            if free.size:
-                L, lands = self.landing.controls(X[free], self.value[cell[free]], self.grid,
-                                                 self.u_max_vector)
-                U[free[lands]] = L[lands]
+        if self.lookahead is not None:
+            rows = np.flatnonzero(self.lookahead.zone[cell])
+            if rows.size:
+                U[rows] = self.lookahead.controls(X[rows], np.clip(U[rows], -self.u_max_vector,
+                                                                   self.u_max_vector),
+                                                  self.u_max_vector)
         U = np.clip(U, -self.u_max_vector, self.u_max_vector)
         return U[0] if single else U
 
@@ -127,7 +128,8 @@ class ChainController:
         """The same controller read with another interpolation."""
         return ChainController(self.grid, self.controls, self.u_max_vector, value=self.value,
                                occupancy=self.occupancy, interpolation=interpolation,
-                               exact=self.exact, landing=self.landing, problem=self.problem,
+                               exact=self.exact, lookahead=self.lookahead,
+                               problem=self.problem,
                                objective_predicted=self.objective_predicted,
                                provenance=self.provenance, info=self.info)
 
@@ -137,7 +139,7 @@ class ChainController:
         header = {
             "grid": self.grid.to_dict(),
             "interpolation": self.interpolation,
-            "hold": None if self.landing is None else self.landing.hold,
+            "hold": None if self.lookahead is None else self.lookahead.hold,
             "u_max": self.u_max_vector.tolist(),
             "n_inputs": self.n_inputs,
             "problem": self.problem,
@@ -147,8 +149,8 @@ class ChainController:
         }
         arrays = {"controls": self.controls, "value": self.value, "occupancy": self.occupancy,
                   "exact": self.exact.astype(np.uint8)}
-        if self.landing is not None:
-            arrays |= self.landing.to_arrays()
+        if self.lookahead is not None:
+            arrays |= self.lookahead.to_arrays()
         return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
 
     @classmethod
@@ -161,7 +163,7 @@ class ChainController:
             return cls(grid, art.array("controls"), np.asarray(h["u_max"], dtype=float),
                        value=art.array("value"), occupancy=art.array("occupancy"),
                        interpolation=str(h["interpolation"]), exact=art.array("exact"),
-                       landing=Landing.from_arrays(art.arrays, h.get("hold") or 0.0),
+                       lookahead=Lookahead.from_arrays(grid, art.arrays, h.get("hold") or 0.0),
                        problem=h.get("problem"),
                        objective_predicted=h.get("objective_predicted"),
                        provenance=h.get("provenance"), info=h.get("info"))

@@ -158,7 +158,7 @@ def _solve_level(chain: ControlledChain, prev: tuple[ControlledChain, np.ndarray
     result = policy_iteration(chain, start, reward=reward, ignore_constraints=True)
     levels.append(LevelReport(shape, "policy-iteration", result.iterations,
                               result.evaluation.value, time.perf_counter() - t0))
-    if not chain.constraints:
+    if solver != "lp":
         return ChainSolution(chain, result.policy, result.evaluation, "policy-iteration")
     t0 = time.perf_counter()
     lp = solve_occupancy_lp(chain, warm=result.policy)

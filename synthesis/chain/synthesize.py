@@ -19,12 +19,12 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from synthesis.chain.build import build_chain
+from synthesis.chain.build import build_chain, speed_bounds
 from synthesis.chain.chain import ControlledChain, Policy
 from synthesis.chain.controller import ChainController
 from synthesis.chain.grid import CellGrid
-from synthesis.chain.iteration import greedy
-from synthesis.chain.landing import Landing
+from synthesis.chain.iteration import filled_values, greedy
+from synthesis.chain.lookahead import MAX_LANDING, Lookahead, lookahead_zone
 from synthesis.chain.solve import SOLVERS, ChainSolution, solve_chain, solve_occupation_constrained
 from synthesis.chain.verify import MAX_ROUNDS, next_bounds, satisfied, simulate_occupations
 
@@ -210,16 +210,36 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
             "principal_inputs": chain.rates.principal,
             "occupation_bounds": [c.gamma for c in chain.constraints],
             "operators": getattr(operators, "name", type(operators).__name__)}
-    parking = np.flatnonzero(chain.live & (chain.out_rates(policy).sum(axis=1) == 0.0))
-    landing = Landing.build(grid, parking, solution.evaluation.V, fields, hold)
+    lookahead = _lookahead(chain, policy, solution.evaluation.V, fields, hold)
     return ChainController(
         grid, chain.controls(policy), chain.rates.u_max, value=solution.evaluation.V,
         occupancy=solution.evaluation.rho,
         interpolation=interpolation or DEFAULT_INTERPOLATION, exact=chain.hold_zone,
-        landing=landing, problem=problem.to_dict(), objective_predicted=value,
+        lookahead=lookahead, problem=problem.to_dict(), objective_predicted=value,
         provenance=provenance(method="chain", cells=list(grid.shape), solver=solution.method,
                               hold=hold, operators=info["operators"]),
         info=info)
+
+
+def _lookahead(chain: ControlledChain, policy: Policy, V: np.ndarray, fields: Callable,
+               hold: float) -> Lookahead | None:
+    """The one-period lookahead of a sampled controller (:mod:`synthesis.chain.lookahead`):
+    on cells within one period's travel of a blocked cell or of a parking cell."""
+    if hold <= 0:
+        return None
+    grid = chain.grid
+    parking = chain.live & (chain.out_rates(policy).sum(axis=1) == 0.0)
+    reach = hold * speed_bounds(fields, grid, chain.rates.u_max)
+    zone = lookahead_zone(grid, parking | ~chain.live, reach)
+    F = np.zeros((grid.n_cells, chain.n_inputs + 1, grid.n_dims))
+    cells = np.flatnonzero(zone)
+    for part in np.array_split(cells, max(1, cells.size // 65536)):
+        if part.size:
+            F[part] = np.asarray(fields(grid.centres(part)), dtype=float)
+    best = np.flatnonzero(parking)
+    best = best[np.argsort(-V[best], kind="stable")[:MAX_LANDING]]
+    return Lookahead(grid, filled_values(chain, V), ~chain.live, zone, F, grid.centres(best),
+                     hold)
 
 
 def _meet_held_bounds(problem: Any, operators: Any, fields: Callable, solution: ChainSolution,

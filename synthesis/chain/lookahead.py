@@ -1,0 +1,133 @@
+"""One-period lookahead on the chain's value function: the sampled-data end of a chain policy.
+
+The chain's policy is a continuous-time feedback. Held for a control period ``dt`` it jumps:
+over a parking cell narrower than ``u_max dt`` (the state chatters around it), past a turn
+into a gap narrower than ``u_max dt`` (the state oscillates along a wall). Where that can
+happen, the controller holds instead the control whose end point after one period is best for
+the chain's value function V:
+
+    u(x) = argmax_{u in C} V(x + (f_0 + F u) dt)    over candidates whose sweep is clear,
+
+with V read multilinearly (blocked cells below every viable value, lower the deeper they
+lie) and the model's fields at the cell centre. The candidates C are a tensor grid of
+:data:`LEVELS` values per input, the chain's own control, and the least-squares controls that
+land on the best parking cells within reach. A candidate is clear when points along its chord,
+spaced at most half a cell, avoid blocked cells and the box's outside (a hard set is wrapped
+in a layer of blocked cells at least one cell thick, so the chord cannot cross it unseen).
+
+It runs on the *lookahead zone* only: cells within one period's travel of a hard set or of a
+parking cell. Elsewhere the chain's control is already right for the held loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+from scipy.ndimage import maximum_filter
+
+from synthesis.chain.grid import CellGrid
+
+#: candidate control values per input (a tensor grid over the box)
+LEVELS = 9
+#: at most this many parking cells (the best by value) give landing candidates
+MAX_LANDING = 64
+
+
+@dataclass
+class Lookahead:
+    """See the module docstring.
+
+    Attributes
+    ----------
+    grid
+        The cells.
+    values
+        (N,) V with blocked cells filled (see :func:`synthesis.chain.iteration.filled_values`).
+    blocked
+        (N,) cells a chord must not cross.
+    zone
+        (N,) cells where the lookahead replaces the chain's control.
+    fields
+        (N, m + 1, n) f_0..f_m at the cell centres (zero outside the zone).
+    parking
+        (P, n) centres of the best parking cells.
+    hold
+        The control period dt (> 0).
+    """
+
+    grid: CellGrid
+    values: np.ndarray
+    blocked: np.ndarray
+    zone: np.ndarray
+    fields: np.ndarray
+    parking: np.ndarray
+    hold: float
+
+    def __post_init__(self) -> None:
+        self._V = RegularGridInterpolator(self.grid.axes(), self.values.reshape(self.grid.shape),
+                                          method="linear", bounds_error=False, fill_value=None)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"lookahead_values": self.values, "lookahead_blocked": self.blocked.astype(np.uint8),
+                "lookahead_zone": self.zone.astype(np.uint8), "lookahead_fields": self.fields,
+                "lookahead_parking": self.parking}
+
+    @classmethod
+    def from_arrays(cls, grid: CellGrid, arrays: dict[str, np.ndarray], hold: float
+                    ) -> Lookahead | None:
+        if "lookahead_values" not in arrays:
+            return None
+        return cls(grid, arrays["lookahead_values"], arrays["lookahead_blocked"].astype(bool),
+                   arrays["lookahead_zone"].astype(bool), arrays["lookahead_fields"],
+                   arrays["lookahead_parking"], float(hold))
+
+    def _landing(self, X: np.ndarray, F0: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """(R, P, m) least-squares controls landing on each parking cell from each row."""
+        G = np.einsum("rmn,rkn->rmk", F, F)
+        Ginv = np.linalg.pinv(G)
+        rhs = (self.parking[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
+        return np.einsum("rmk,rkn,rpn->rpm", Ginv, F, rhs)
+
+    def controls(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+        """The lookahead controls (R, m) for the rows of X (all in the zone)."""
+        R, n = X.shape
+        m = u_max.size
+        cell = self.grid.cell_of(X)
+        F0, F = self.fields[cell, 0, :], self.fields[cell, 1:, :]  # (R, n), (R, m, n)
+        axes = [np.linspace(-u, u, LEVELS) for u in u_max]
+        grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
+        cand = np.concatenate([np.broadcast_to(grid_u, (R, *grid_u.shape)), U_chain[:, None, :],
+                               np.clip(self._landing(X, F0, F), -u_max, u_max)], axis=1)
+        D = (F0[:, None, :] + np.einsum("rcm,rmn->rcn", cand, F)) * self.hold  # (R, C, n)
+        end = X[:, None, :] + D
+        clear = self._clear(X, D)
+        V = self._V(np.clip(end, self.grid.box.lo_array, self.grid.box.hi_array).reshape(-1, n))
+        score = np.where(clear, V.reshape(R, -1), -np.inf)
+        best = np.argmax(score, axis=1)
+        out = cand[np.arange(R), best]
+        stuck = ~np.isfinite(score[np.arange(R), best])
+        out[stuck] = U_chain[stuck]
+        return out
+
+    def _clear(self, X: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """(R, C): the chord from X along D avoids blocked cells and the outside."""
+        steps = int(np.ceil(np.max(np.abs(D) / (0.5 * self.grid.h), initial=0.0))) + 1
+        lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
+        ok = np.ones(D.shape[:2], dtype=bool)
+        for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
+            P = X[:, None, :] + s * D
+            inside = np.all((P >= lo) & (P <= hi), axis=2)
+            cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(ok.shape)
+            ok &= inside & ~self.blocked[cells]
+        return ok
+
+
+def lookahead_zone(grid: CellGrid, targets: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(N,) cells whose box grown by ``reach`` (n,) contains a cell of ``targets`` (N,) bool
+    (a box dilation of the target mask by ``ceil(reach / h)`` cells per axis)."""
+    k = np.ceil(np.asarray(reach) / grid.h).astype(int)
+    size = tuple(int(2 * kk + 1) for kk in k)
+    return maximum_filter(targets.reshape(grid.shape).astype(np.uint8), size=size,
+                          mode="constant").ravel().astype(bool)
