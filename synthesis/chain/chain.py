@@ -29,7 +29,7 @@ import scipy.sparse as sp
 
 from densnav_data.errors import DensnavError
 from synthesis.chain.grid import CellGrid
-from synthesis.chain.linalg import solve_sparse
+from synthesis.chain.linalg import ChainSolver
 from synthesis.chain.rates import RATE_TOL, UpwindRates
 
 
@@ -172,27 +172,32 @@ class ControlledChain:
         reward = np.asarray(reward, dtype=float)
         return reward if reward.ndim == 1 else np.einsum("na,na->n", policy.weights, reward)
 
+    def solver(self, policy: Policy) -> ChainSolver:
+        """The (factorised) operator ``lambda I - Q`` of ``policy`` on the viable cells."""
+        return ChainSolver(self.operator(policy), self.grid.n_dims)
+
     def evaluate(self, policy: Policy, *, V0: np.ndarray | None = None,
-                 reward: np.ndarray | None = None) -> Evaluation:
-        """Exact value function and occupancy of ``policy`` (two sparse solves), for the
-        chain's reward or ``reward`` (see :meth:`policy_reward`)."""
-        A = self.operator(policy)
-        b = self.policy_reward(policy, reward)[self.live_cells]
-        d = self.initial[self.live_cells]
-        x0 = None if V0 is None else V0[self.live_cells]
-        v, r = solve_sparse(A, b, d, n_dims=self.grid.n_dims, x0=x0)
+                 reward: np.ndarray | None = None, solver: ChainSolver | None = None
+                 ) -> Evaluation:
+        """Exact value function and occupancy of ``policy`` (one factorisation, two solves),
+        for the chain's reward or ``reward`` (see :meth:`policy_reward`); ``solver`` reuses a
+        factorisation of the same policy's operator."""
+        S = solver if solver is not None else self.solver(policy)
+        v = S.solve(self.policy_reward(policy, reward)[self.live_cells],
+                    None if V0 is None else V0[self.live_cells])
+        r = S.solve_transposed(self.initial[self.live_cells])
         V = np.full(self.grid.n_cells, np.nan)
         rho = np.full(self.grid.n_cells, np.nan)
         V[self.live_cells], rho[self.live_cells] = v, r
-        return Evaluation(V, rho, float(d @ v))
+        return Evaluation(V, rho, float(self.initial[self.live_cells] @ v))
 
     def value_only(self, policy: Policy, *, V0: np.ndarray | None = None,
-                   reward: np.ndarray | None = None) -> np.ndarray:
-        """The value function of ``policy`` (one sparse solve), NaN on blocked cells."""
-        A = self.operator(policy)
-        x0 = None if V0 is None else V0[self.live_cells]
-        b = self.policy_reward(policy, reward)[self.live_cells]
-        v, _ = solve_sparse(A, b, None, n_dims=self.grid.n_dims, x0=x0)
+                   reward: np.ndarray | None = None, solver: ChainSolver | None = None
+                   ) -> np.ndarray:
+        """The value function of ``policy`` (one solve), NaN on blocked cells."""
+        S = solver if solver is not None else self.solver(policy)
+        v = S.solve(self.policy_reward(policy, reward)[self.live_cells],
+                    None if V0 is None else V0[self.live_cells])
         V = np.full(self.grid.n_cells, np.nan)
         V[self.live_cells] = v
         return V

@@ -67,7 +67,7 @@ def _column(chain: ControlledChain, policy: Policy, evaluation: Evaluation) -> C
 def _price(chain: ControlledChain, mu: np.ndarray, start: Policy) -> tuple[Column, float, int]:
     """Optimal policy for the Lagrangian reward; its column, Lagrangian value, PI steps."""
     res = policy_iteration(chain, start, reward=chain.lagrangian(mu), ignore_constraints=True)
-    ev = chain.evaluate(res.policy, V0=res.evaluation.V)  # the true reward's evaluation
+    ev = chain.evaluate(res.policy, solver=res.solver)  # the true reward, same factorisation
     return _column(chain, res.policy, ev), res.evaluation.value, res.iterations
 
 
@@ -96,15 +96,19 @@ def _master(columns: list[Column], gamma: np.ndarray) -> tuple[np.ndarray, np.nd
     return p / p.sum(), mu, sigma
 
 
-def _feasible_column(chain: ControlledChain, start: Policy, gamma: np.ndarray) -> Column:
-    """A column meeting every occupation bound, by policy iteration on growing penalties."""
+def _feasible_column(chain: ControlledChain, start: Policy, gamma: np.ndarray,
+                     mu0: np.ndarray | None = None) -> tuple[Column, int]:
+    """A column meeting every occupation bound, by policy iteration on growing penalties
+    (from ``mu0``, a coarser level's multipliers, when given); also the PI steps spent."""
     top = max(float(np.abs(chain.reward).max()), 1e-300)
-    col = None
-    for step in PENALTY_STEPS:
-        mu = np.full(gamma.size, step * top / chain.discount)
-        col, _, _ = _price(chain, mu, start)
+    col, steps = None, 0
+    trials = ([mu0 * f for f in (1.0, 2.0, 8.0)] if mu0 is not None and np.any(mu0 > 0) else [])
+    trials += [np.full(gamma.size, f * top / chain.discount) for f in PENALTY_STEPS]
+    for mu in trials:
+        col, _, k = _price(chain, np.asarray(mu, dtype=float), start)
+        steps += k
         if np.all(col.occupation <= gamma * (1 + 1e-12)):
-            return col
+            return col, steps
         start = col.policy
     worst = [f"{c.name}: {o:.3g} > gamma {c.gamma:g}" for c, o in
              zip(chain.constraints, col.occupation, strict=True) if o > c.gamma]
@@ -124,14 +128,19 @@ def _mixture(chain: ControlledChain, columns: list[Column], p: np.ndarray
     return Policy(W), np.where(chain.live, rho, np.nan)
 
 
-def solve_constrained(chain: ControlledChain, start: Policy) -> ConstrainedSolution:
-    """Exact optimum of the chain with occupation rows (see the module docstring)."""
+def solve_constrained(chain: ControlledChain, start: Policy,
+                      multipliers: list[float] | None = None) -> ConstrainedSolution:
+    """Exact optimum of the chain with occupation rows (see the module docstring); a coarser
+    level's ``multipliers`` shorten the search for the first feasible column."""
     gamma = np.array([c.gamma for c in chain.constraints])
     first, _, steps = _price(chain, np.zeros(gamma.size), start)
     if np.all(first.occupation <= gamma):
         return ConstrainedSolution(first.policy, first.evaluation.rho, first.evaluation.value,
                                    [0.0] * gamma.size, 1, steps)
-    columns = [first, _feasible_column(chain, first.policy, gamma)]
+    mu0 = None if multipliers is None else np.asarray(multipliers, dtype=float)
+    feasible, k = _feasible_column(chain, first.policy, gamma, mu0)
+    steps += k
+    columns = [first, feasible]
     for _ in range(MAX_COLUMNS):
         p, mu, sigma = _master(columns, gamma)
         best = columns[int(np.argmax(p))]

@@ -20,6 +20,7 @@ from scipy.ndimage import distance_transform_edt
 
 from densnav_data.errors import DensnavError
 from synthesis.chain.chain import ControlledChain, Evaluation, Policy, joint
+from synthesis.chain.linalg import ChainSolver
 
 #: improvement (relative to max |V| x the largest rate) an action needs to replace another
 IMPROVEMENT_TOL = 1e-10
@@ -33,6 +34,7 @@ class IterationResult:
     policy: Policy
     evaluation: Evaluation
     iterations: int
+    solver: ChainSolver | None = None  # the final policy's factorised operator
 
 
 def filled_values(chain: ControlledChain, V: np.ndarray) -> np.ndarray:
@@ -136,10 +138,12 @@ def policy_iteration(chain: ControlledChain, initial: Policy | None = None, *,
         policy = initial
     V = None
     for it in range(1, max_iterations + 1):
-        V = chain.value_only(policy, V0=V, reward=b)
+        solver = chain.solver(policy)
+        V = chain.value_only(policy, V0=V, reward=b, solver=solver)
         new = greedy(chain, V, policy, frozen=frozen, reward=b)
         if np.array_equal(new.indices(), policy.indices()):
-            return IterationResult(policy, chain.evaluate(policy, V0=V, reward=b), it)
+            return IterationResult(policy, chain.evaluate(policy, V0=V, reward=b, solver=solver),
+                                   it, solver)
         policy = new if frozen is None else Policy(
             np.where(frozen[:, None], policy.weights, new.weights))
     raise DensnavError(f"chain: policy iteration did not settle in {max_iterations} steps")

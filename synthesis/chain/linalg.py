@@ -44,17 +44,26 @@ def _iterative(A: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray | None, what: s
     return x
 
 
-def solve_sparse(A: sp.csr_matrix, b: np.ndarray, d: np.ndarray | None, *, n_dims: int,
-                 x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """``v = A^{-1} b`` and, if ``d`` is given, ``r = A^{-T} d``, for a chain on an
-    ``n_dims``-D grid (``x0``: a guess for v, used by the iterative path)."""
-    if A.shape[0] == 0:
-        return np.zeros(0), None if d is None else np.zeros(0)
-    if use_direct(A.shape[0], n_dims):
-        lu = spla.splu(A.tocsc(), permc_spec="COLAMD")
-        v = lu.solve(b)
-        r = None if d is None else lu.solve(d, trans="T")
-        return v, r
-    v = _iterative(A, b, x0, "value")
-    r = None if d is None else _iterative(A.T.tocsr(), d, None, "occupancy")
-    return v, r
+class ChainSolver:
+    """Solves ``A v = b`` and ``A^T r = d`` for one chain operator, factorising it at most once
+    (see the module docstring for the choice of method)."""
+
+    def __init__(self, A: sp.csr_matrix, n_dims: int) -> None:
+        self.A = A
+        self.direct = use_direct(A.shape[0], n_dims)
+        self._lu = (spla.splu(A.tocsc(), permc_spec="COLAMD")
+                    if self.direct and A.shape[0] else None)
+
+    def solve(self, b: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+        if self.A.shape[0] == 0:
+            return np.zeros(0)
+        if self._lu is not None:
+            return self._lu.solve(np.asarray(b, dtype=float))
+        return _iterative(self.A, b, x0, "value")
+
+    def solve_transposed(self, d: np.ndarray) -> np.ndarray:
+        if self.A.shape[0] == 0:
+            return np.zeros(0)
+        if self._lu is not None:
+            return self._lu.solve(np.asarray(d, dtype=float), trans="T")
+        return _iterative(self.A.T.tocsr(), d, None, "occupancy")

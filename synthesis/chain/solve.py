@@ -93,10 +93,12 @@ def _lagrangian_completion(chain: ControlledChain, policy: Policy, rho: np.ndarr
                             reward=chain.lagrangian(multipliers)).policy
 
 
-def solve_occupation_constrained(chain: ControlledChain, start: Policy) -> ChainSolution:
-    """Column generation from ``start``, then the Lagrangian completion off the support."""
+def solve_occupation_constrained(chain: ControlledChain, start: Policy,
+                                 multipliers: list[float] | None = None) -> ChainSolution:
+    """Column generation from ``start`` (and a coarser level's ``multipliers``), then the
+    Lagrangian completion off the support."""
     t0 = time.perf_counter()
-    cs = solve_constrained(chain, start)
+    cs = solve_constrained(chain, start, multipliers)
     policy = _lagrangian_completion(chain, cs.policy, cs.rho, cs.multipliers)
     evaluation = chain.evaluate(policy)
     level = LevelReport(chain.grid.shape, f"column-generation ({cs.columns} columns)",
@@ -150,8 +152,8 @@ def _solve_level(chain: ControlledChain, prev: tuple[ControlledChain, np.ndarray
     reward = chain.lagrangian(multipliers) if chain.constraints and multipliers else None
     start = None if prev is None else prolong(prev[0], prev[1], chain)
     if solver == "exact" and chain.constraints:
-        out = solve_occupation_constrained(chain, start or greedy(chain, chain.reward /
-                                                                  chain.discount))
+        out = solve_occupation_constrained(
+            chain, start or greedy(chain, chain.reward / chain.discount), multipliers)
         levels.extend(out.levels)
         levels[-1].seconds = time.perf_counter() - t0
         return out

@@ -271,6 +271,6 @@ def _meet_held_bounds(problem: Any, operators: Any, fields: Callable, solution: 
             con.gamma = float(b)
         if progress is not None:
             progress(f"tightening the chain's occupation bounds to {bounds.tolist()}")
-        solution = solve_occupation_constrained(chain, solution.policy)
+        solution = solve_occupation_constrained(chain, solution.policy, solution.multipliers)
         controller = _controller(problem, operators, fields, solution, hold, interpolation)
     return solution, controller, checks
