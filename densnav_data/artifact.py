@@ -31,6 +31,11 @@ class Artifact:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     path: Path | None = None
 
+    @property
+    def kind(self) -> str:
+        """The declared kind: ``header["schema"]`` without its ``"densnav."`` prefix."""
+        return str(self.header.get("schema", "")).removeprefix("densnav.")
+
     def array(self, name: str) -> np.ndarray:
         """The array ``name``, or a :class:`DensnavError` naming the file and the missing key."""
         try:
@@ -96,8 +101,9 @@ def write_artifact(
     return path
 
 
-def read_artifact(path: str | os.PathLike, kind: str, *, max_schema_version: int = 1) -> Artifact:
-    """Read and validate an artifact of ``kind``.
+def read_artifact(path: str | os.PathLike, kind: str | None = None, *,
+                  max_schema_version: int = 1) -> Artifact:
+    """Read and validate an artifact of ``kind`` (None: of any kind; see :attr:`Artifact.kind`).
 
     Raises
     ------
@@ -117,10 +123,17 @@ def read_artifact(path: str | os.PathLike, kind: str, *, max_schema_version: int
         if isinstance(exc, DensnavError):
             raise
         raise DensnavError(f"{path}: not a readable densnav artifact ({exc})") from exc
-    expected = f"densnav.{kind}"
-    if header.get("schema") != expected:
+    schema = header.get("schema")
+    if kind is None:
+        expected = str(schema)
+        ok = isinstance(schema, str) and schema.startswith("densnav.")
+    else:
+        expected = f"densnav.{kind}"
+        ok = schema == expected
+    if not ok:
         raise DensnavError(
-            f"{path}: expected a {expected!r} artifact, found {header.get('schema')!r}"
+            f"{path}: expected a {expected if kind else 'densnav.<kind>'!r} artifact, found "
+            f"{schema!r}"
         )
     version = header.get("schema_version")
     if not isinstance(version, int) or version > max_schema_version:

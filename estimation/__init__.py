@@ -1,36 +1,22 @@
 """Estimation: dictionaries, generator / discrete EDMD with control, PF duals, operator models.
 
-The main names are importable from the package; each is loaded on first use (PEP 562), so
-``import estimation`` stays cheap and submodules never import each other through it.
+The main names are importable from the package. Submodules import each other directly, never
+through the package.
 """
 
-from __future__ import annotations
+from estimation.diagnostics import generator_error
+from estimation.dictionaries import Dictionary, dictionary_from_dict, make_dictionary
+from estimation.discrete import DiscreteEDMD
+from estimation.distributed import fit_dask
+from estimation.duality import pf_generators, weak_form_matrices
+from estimation.edmd import GeneratorEDMD, IllConditionedWarning, finite_differences
+from estimation.model import OperatorModel, load_operators
+from estimation.operators import ANALYTIC_MODELS, GeneratorOperators, VectorFieldOperators
+from estimation.quadrature import box_quadrature, gram_matrix
+from estimation.statistics import SufficientStatistics
 
-from densnav_data.lazy import lazy_exports
-
-_EXPORTS = {
-    "Dictionary": "estimation.dictionaries",
-    "make_dictionary": "estimation.dictionaries",
-    "dictionary_from_dict": "estimation.dictionaries",
-    "box_quadrature": "estimation.quadrature",
-    "gram_matrix": "estimation.quadrature",
-    "GeneratorOperators": "estimation.operators",
-    "VectorFieldOperators": "estimation.operators",
-    "ANALYTIC_MODELS": "estimation.operators",
-    "SufficientStatistics": "estimation.statistics",
-    "GeneratorEDMD": "estimation.edmd",
-    "IllConditionedWarning": "estimation.edmd",
-    "finite_differences": "estimation.edmd",
-    "DiscreteEDMD": "estimation.discrete",
-    "pf_generators": "estimation.duality",
-    "weak_form_matrices": "estimation.duality",
-    "generator_error": "estimation.diagnostics",
-    "fit_dask": "estimation.distributed",
-    "OperatorModel": "estimation.model",
-    "load_operators": "estimation.model",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-__getattr__, __dir__ = lazy_exports("estimation", globals(), _EXPORTS)
+__all__ = ["ANALYTIC_MODELS", "Dictionary", "DiscreteEDMD", "GeneratorEDMD", "GeneratorOperators",
+           "IllConditionedWarning", "OperatorModel", "SufficientStatistics",
+           "VectorFieldOperators", "box_quadrature", "dictionary_from_dict", "finite_differences",
+           "fit_dask", "generator_error", "gram_matrix", "load_operators", "make_dictionary",
+           "pf_generators", "weak_form_matrices"]

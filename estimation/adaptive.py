@@ -1,36 +1,28 @@
-"""Dictionaries that concentrate where the optimal occupancy concentrates.
+"""Where the optimal occupancy concentrates, and what a program needs to resolve it there.
 
-The optimal discounted occupancy rho piles up at the peaks of the objective (parking at the
-peak of b is worth ~1/lambda per unit mass), so the objective a dictionary can reach is limited
-by how sharply its span can concentrate there: a Gaussian bump of standard deviation sigma
-captures ``int b rho / int rho = 1 / (1 + 4 s sigma^2 / 2)`` of b = exp(-s |x - c|^2) in 2-D
-(DESIGN section 5: 0.74 with degree-8 polynomials, 0.89 with RBF width 0.25). A uniform grid
-fine enough everywhere costs D ~ (width / sigma)^n functions; instead this module builds a
-**multi-resolution** RBF dictionary: a coarse grid over the box (transport, the equilibrium)
-plus patches of ever narrower RBFs centred on the objective's peaks (each level halves the
-width, its centres spaced one width apart), and the matching collocation points and
-quadrature the program needs to resolve them.
-
-The result is a plain :class:`estimation.dictionaries.RBFDictionary` (arbitrary centres,
-per-centre widths), so ``to_dict()`` / ``dictionary_from_dict`` round-trip it exactly; wrap it
-in :class:`~estimation.dictionaries.OrthonormalDictionary` (``quadrature_nodes`` >= 4 / finest
-width per unit length) to condition the LP.
+The optimal discounted occupancy piles up at the peaks of the objective, so the objective a
+dictionary can reach is limited by how sharply its span concentrates there
+(``docs/estimation.md``). :func:`objective_peaks` finds the peaks of a (time-integrated)
+objective; the multi-resolution RBF dictionary refined on them is
+:func:`estimation.rbf.multiresolution_rbf`; :func:`refined_points` and
+:func:`refined_quadrature` are the collocation points and the quadrature that resolve its
+narrow functions. The navigation problem's concentrated dictionary is built in
+:mod:`synthesis.concentration`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+import itertools
+from collections.abc import Callable
 
 import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
-from estimation.dictionaries import OrthonormalDictionary, RBFDictionary
 from estimation.quadrature import Quadrature, box_quadrature
+from estimation.rbf import RBFDictionary
 
-__all__ = ["objective_peaks", "multiresolution_rbf", "refined_points", "refined_quadrature",
-           "concentrated_dictionary", "parse_mrrbf_spec"]
+__all__ = ["objective_peaks", "refined_points", "refined_quadrature"]
 
 
 def objective_peaks(objective: Callable[[np.ndarray], np.ndarray], box: Box, count: int = 1,
@@ -68,111 +60,6 @@ def objective_peaks(objective: Callable[[np.ndarray], np.ndarray], box: Box, cou
     if not peaks:
         raise DensnavError("objective_peaks: the objective has no interior maximum on the grid")
     return np.asarray(peaks)
-
-
-def _patch(center: np.ndarray, width: float, half: int, box: Box) -> np.ndarray:
-    """Centres ``center + width * k``, k in {-half..half}^n, inside the box."""
-    n = center.shape[0]
-    ks = np.arange(-half, half + 1, dtype=float)
-    mesh = np.meshgrid(*([ks] * n), indexing="ij")
-    off = np.stack([m.ravel() for m in mesh], axis=1) * width
-    P = center[None, :] + off
-    return P[box.contains(P)]
-
-
-def multiresolution_rbf(
-    box: Box,
-    peaks: np.ndarray,
-    *,
-    coarse: int = 10,
-    coarse_width: float | None = None,
-    levels: Sequence[float] = (0.1, 0.05),
-    half: int = 1,
-    extra_centers: np.ndarray | None = None,
-    extra_width: float | None = None,
-    constant: bool = True,
-) -> RBFDictionary:
-    """Coarse RBF grid plus patches of narrow RBFs on the peaks.
-
-    Parameters
-    ----------
-    box
-        Domain.
-    peaks
-        (P, n) points where the occupancy concentrates (:func:`objective_peaks`).
-    coarse, coarse_width
-        Coarse grid ``coarse^n`` spanning the box, width default = 1.125 x grid spacing
-        (``rbf:grid=10,width=0.25`` on [-1, 1]^2).
-    levels
-        Widths of the refinement levels (decreasing); each level is a ``(2 half + 1)^n`` patch
-        with spacing equal to its width, centred on every peak.
-    extra_centers, extra_width
-        Further centres (e.g. the equilibrium, for stabilisation) with their width
-        (default: the finest level).
-    constant
-        Include the constant function (needed: otherwise the program is unbounded).
-    """
-    peaks = np.atleast_2d(np.asarray(peaks, dtype=float))
-    if peaks.shape[1] != box.n:
-        raise DensnavError(f"multiresolution_rbf: peaks have dimension {peaks.shape[1]}, box "
-                           f"has {box.n}")
-    if coarse < 2:
-        raise DensnavError(f"multiresolution_rbf: coarse grid needs >= 2 points, got {coarse}")
-    levels = [float(s) for s in levels]
-    if any(s <= 0 for s in levels):
-        raise DensnavError(f"multiresolution_rbf: level widths must be > 0, got {levels}")
-    spacing = float(np.max(box.widths)) / (coarse - 1)
-    cw = float(coarse_width) if coarse_width is not None else 1.125 * spacing
-    centers = [box.grid(coarse)]
-    widths = [np.full(centers[0].shape[0], cw)]
-    for s in levels:
-        for p in peaks:
-            C = _patch(p, s, half, box)
-            centers.append(C)
-            widths.append(np.full(C.shape[0], s))
-    if extra_centers is not None:
-        E = np.atleast_2d(np.asarray(extra_centers, dtype=float))
-        ew = float(extra_width) if extra_width is not None else (levels[-1] if levels else cw)
-        centers.append(E)
-        widths.append(np.full(E.shape[0], ew))
-    C = np.concatenate(centers)
-    Wd = np.concatenate(widths)
-    # drop exact duplicates (same centre and width)
-    key = np.round(np.hstack([C, Wd[:, None]]), 12)
-    _, idx = np.unique(key, axis=0, return_index=True)
-    idx = np.sort(idx)
-    pk = ";".join("/".join(f"{v:.12g}" for v in p) for p in peaks)
-    label = (f"mrrbf:grid={coarse},width={cw:.12g},levels={'/'.join(f'{s:g}' for s in levels)},"
-             f"half={half},peaks={pk}")
-    if extra_centers is not None:
-        label = f"rbf:custom,k={C[idx].shape[0]}"
-    return RBFDictionary(box, C[idx], Wd[idx], constant=constant, label=label)
-
-
-def parse_mrrbf_spec(spec: str, box: Box) -> RBFDictionary:
-    """Inverse of the ``spec`` of :func:`multiresolution_rbf`:
-    ``mrrbf:grid=10,width=0.25,levels=0.1/0.05,half=1,peaks=0.5/-0.5[;x/y...]``."""
-    if not spec.startswith("mrrbf:"):
-        raise DensnavError(f"dictionary spec {spec!r}: expected mrrbf:...")
-    kv = {}
-    for part in filter(None, spec[len("mrrbf:"):].split(",")):
-        if "=" not in part:
-            raise DensnavError(f"dictionary spec {spec!r}: expected key=value, got {part!r}")
-        k, v = part.split("=", 1)
-        kv[k.strip()] = v.strip()
-    allowed = {"grid", "width", "levels", "half", "peaks"}
-    if set(kv) - allowed or "peaks" not in kv:
-        raise DensnavError(f"dictionary spec {spec!r}: mrrbf takes grid=INT,width=FLOAT,"
-                           "levels=W1/W2..,half=INT,peaks=X/Y[;X/Y] (peaks required)")
-    try:
-        peaks = np.array([[float(v) for v in p.split("/")] for p in kv["peaks"].split(";")])
-        levels = [float(v) for v in kv["levels"].split("/")] if "levels" in kv else [0.1, 0.05]
-        return multiresolution_rbf(
-            box, peaks, coarse=int(kv.get("grid", 10)),
-            coarse_width=float(kv["width"]) if "width" in kv else None, levels=levels,
-            half=int(kv.get("half", 1)))
-    except ValueError as exc:
-        raise DensnavError(f"dictionary spec {spec!r}: {exc}") from exc
 
 
 def refined_points(box: Box, dictionary: RBFDictionary, per_width: float = 2.0,
@@ -223,8 +110,6 @@ def refined_quadrature(box: Box, peaks: np.ndarray, finest: float, nodes: int = 
             c.add(float(np.clip(p[k] + hw, box.lo[k], box.hi[k])))
         cuts.append(np.array(sorted(c)))
     pts, wts = [], []
-    import itertools
-
     for cell in itertools.product(*[range(len(c) - 1) for c in cuts]):
         lo = np.array([cuts[k][cell[k]] for k in range(n)])
         hi = np.array([cuts[k][cell[k] + 1] for k in range(n)])
@@ -238,58 +123,3 @@ def refined_quadrature(box: Box, peaks: np.ndarray, finest: float, nodes: int = 
         pts.append(rule.points)
         wts.append(rule.weights)
     return Quadrature(np.concatenate(pts), np.concatenate(wts))
-
-
-def concentrated_dictionary(
-    problem: Any,
-    *,
-    levels: Sequence[float] = (0.1, 0.05),
-    coarse: int = 10,
-    half: int = 1,
-    peaks: int = 1,
-    include_equilibrium: bool = False,
-    orthonormal: bool = True,
-    quadrature_nodes: int | None = None,
-) -> RBFDictionary | OrthonormalDictionary:
-    """The multi-resolution dictionary for a navigation problem (peaks of its objective).
-
-    Parameters
-    ----------
-    problem
-        Uses ``box``, ``terms`` (``basis(X)``, ``weight.integral()`` or ``weight.value``),
-        ``equilibrium``.
-    levels, coarse, half
-        See :func:`multiresolution_rbf`.
-    peaks
-        Number of objective peaks refined.
-    include_equilibrium
-        Add a patch at the equilibrium too (for the stabilised programs).
-    orthonormal
-        Wrap in :class:`OrthonormalDictionary` (Gram by ``quadrature_nodes`` Gauss nodes,
-        default ``max(40, 5 * max width / finest level)``).
-    """
-    box = problem.box
-
-    def integrated(X: np.ndarray) -> np.ndarray:
-        out = np.zeros(X.shape[0])
-        for term in problem.terms:
-            w = term.weight
-            wint = float(w.integral()) if hasattr(w, "integral") else 1.0
-            out += wint * np.asarray(term.basis(X), dtype=float)
-        return out
-
-    P = objective_peaks(integrated, box, count=peaks)
-    base = multiresolution_rbf(box, P, coarse=coarse, levels=levels, half=half)
-    if include_equilibrium and levels:
-        # a 3^n patch at the equilibrium at the middle level
-        mid = float(levels[len(levels) // 2])
-        E = _patch(np.asarray(problem.equilibrium, dtype=float), mid, 1, box)
-        k = E.shape[0] + base.centers.shape[0]
-        base = RBFDictionary(box, np.concatenate([base.centers, E]),
-                             np.concatenate([base.widths, np.full(E.shape[0], mid)]),
-                             constant=True, label=f"rbf:custom,k={k}")
-    if not orthonormal:
-        return base
-    finest = float(np.min(base.widths))
-    q = quadrature_nodes or int(max(40, np.ceil(5.0 * float(np.max(box.widths)) / finest)))
-    return OrthonormalDictionary(base, quadrature_nodes=q)

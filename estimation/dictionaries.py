@@ -16,7 +16,7 @@ Kinds: total-degree Legendre polynomials scaled to the box and normalised (``leg
 the default; Gram matrix = identity), raw monomials (``monomial:8``), Gaussian RBFs with a
 constant function (``rbf:grid=10,width=0.25``), and an orthonormalised wrapper of any of them
 (``ortho:rbf:grid=10,width=0.25``), and multi-resolution RBFs refined on the objective's peaks
-(``mrrbf:...``, see :mod:`estimation.adaptive`).
+(``mrrbf:...``, see :mod:`estimation.rbf`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from densnav_data.geometry import Box
+from densnav_data.geometry import Box, as_rows
 from estimation.quadrature import box_quadrature, gram_matrix
+from estimation.rbf import RBFDictionary, parse_mrrbf_spec
 
 
 @runtime_checkable
@@ -82,15 +83,6 @@ def total_degree_indices(n: int, degree: int) -> np.ndarray:
     return np.asarray(rows, dtype=np.int64).reshape(-1, n)
 
 
-def _as_samples(X: np.ndarray, n: int, who: str) -> np.ndarray:
-    X = np.asarray(X, dtype=float)
-    if X.ndim == 1 and n == 1:
-        X = X[:, None]
-    if X.ndim != 2 or X.shape[1] != n:
-        raise DensnavError(f"{who}: expected samples of shape (N, {n}), got {X.shape}")
-    return X
-
-
 class _PolynomialDictionary:
     """Shared machinery: products of 1-D polynomial families over multi-indices."""
 
@@ -126,7 +118,7 @@ class _PolynomialDictionary:
         raise NotImplementedError
 
     def eval(self, X: np.ndarray) -> np.ndarray:
-        X = _as_samples(X, self.n_dims, self.spec)
+        X = as_rows(X, self.n_dims, self.spec)
         V, _ = self.univariate_tables(X)
         out = np.ones((X.shape[0], self.n_features))
         for k in range(self.n_dims):
@@ -134,7 +126,7 @@ class _PolynomialDictionary:
         return out
 
     def grad(self, X: np.ndarray) -> np.ndarray:
-        X = _as_samples(X, self.n_dims, self.spec)
+        X = as_rows(X, self.n_dims, self.spec)
         V, dV = self.univariate_tables(X)
         n = self.n_dims
         factors = [V[:, k, self.indices[:, k]] for k in range(n)]
@@ -189,91 +181,6 @@ class MonomialDictionary(_PolynomialDictionary):
         if d >= 1:
             dV[..., 1:] = powers[1:] * X[..., None] ** powers[:-1]
         return V, dV
-
-
-class RBFDictionary:
-    """Gaussian RBFs ``exp(-||x - c||^2 / (2 w^2))``, with the constant function first.
-
-    Parameters
-    ----------
-    box
-        Domain.
-    centers
-        (K, n) centres.
-    widths
-        Scalar or (K,) standard deviations.
-    constant
-        Include the constant function (needed: without it the navigation program is unbounded).
-    """
-
-    kind = "rbf"
-
-    def __init__(
-        self,
-        box: Box,
-        centers: np.ndarray,
-        widths: float | np.ndarray,
-        constant: bool = True,
-        label: str | None = None,
-    ) -> None:
-        centers = np.atleast_2d(np.asarray(centers, dtype=float))
-        if centers.shape[1] != box.n:
-            raise DensnavError(f"rbf: centres have dimension {centers.shape[1]}, box has {box.n}")
-        widths = np.broadcast_to(np.asarray(widths, dtype=float), (centers.shape[0],)).copy()
-        if np.any(widths <= 0) or not np.all(np.isfinite(widths)):
-            raise DensnavError(f"rbf: widths must be positive and finite, got {widths.min()}")
-        self.box = box
-        self.centers = centers
-        self.widths = widths
-        self.constant = bool(constant)
-        self._label = label
-
-    @classmethod
-    def on_grid(cls, box: Box, per_dim: int, width: float, constant: bool = True) -> RBFDictionary:
-        """Centres on a ``per_dim``^n grid spanning the box (faces included)."""
-        return cls(
-            box, box.grid(per_dim), width, constant, label=f"rbf:grid={per_dim},width={width:g}"
-        )
-
-    @property
-    def n_features(self) -> int:
-        return self.centers.shape[0] + int(self.constant)
-
-    @property
-    def n_dims(self) -> int:
-        return self.box.n
-
-    @property
-    def spec(self) -> str:
-        return self._label or f"rbf:custom,k={self.centers.shape[0]}"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": "rbf",
-            "box": self.box.to_dict(),
-            "centers": self.centers.tolist(),
-            "widths": self.widths.tolist(),
-            "constant": self.constant,
-            "label": self.spec,
-        }
-
-    def _gauss(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        diff = X[:, None, :] - self.centers[None, :, :]  # (N, K, n)
-        r2 = np.einsum("nkj,nkj->nk", diff, diff)
-        return np.exp(-0.5 * r2 / self.widths**2), diff
-
-    def eval(self, X: np.ndarray) -> np.ndarray:
-        X = _as_samples(X, self.n_dims, self.spec)
-        G, _ = self._gauss(X)
-        return np.hstack([np.ones((X.shape[0], 1)), G]) if self.constant else G
-
-    def grad(self, X: np.ndarray) -> np.ndarray:
-        X = _as_samples(X, self.n_dims, self.spec)
-        G, diff = self._gauss(X)
-        dG = -(G / self.widths**2)[:, :, None] * diff
-        if self.constant:
-            dG = np.concatenate([np.zeros((X.shape[0], 1, self.n_dims)), dG], axis=1)
-        return dG
 
 
 class OrthonormalDictionary:
@@ -369,8 +276,6 @@ def make_dictionary(spec: str | dict[str, Any], box: Box) -> Dictionary:
         except ValueError as exc:
             raise DensnavError(f"dictionary spec {spec!r}: {exc}") from exc
     if spec.startswith("mrrbf:"):
-        from estimation.adaptive import parse_mrrbf_spec  # built on RBFDictionary
-
         return parse_mrrbf_spec(spec, box)
     raise DensnavError(
         f"dictionary spec {spec!r} does not parse; use legendre:DEG, monomial:DEG, "

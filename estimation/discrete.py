@@ -22,10 +22,9 @@ using the empirical input moments kept in the statistics.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import coordinate_coefficients
@@ -39,9 +38,6 @@ from estimation.edmd import (
     solve_generators,
 )
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
-
-if TYPE_CHECKING:
-    from densnav_data.dataset import TrajectoryDataset
 
 __all__ = ["GENERATOR_METHODS", "DiscreteEDMD", "generators_from_koopman", "transition_pairs"]
 

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from estimation.edmd import (
@@ -31,9 +32,6 @@ from estimation.edmd import (
     uses_finite_differences,
 )
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
-
-if TYPE_CHECKING:
-    from densnav_data.dataset import TrajectoryDataset
 
 __all__ = ["block_statistics", "dask_statistics", "fit_dask", "pin_blas_threads"]
 

@@ -10,18 +10,16 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
 from estimation.diagnostics import predict_dpsi
 from estimation.dictionaries import Dictionary, make_dictionary
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
-
-if TYPE_CHECKING:
-    from densnav_data.dataset import TrajectoryDataset
 
 __all__ = [
     "DERIVATIVES",

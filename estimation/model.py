@@ -18,23 +18,22 @@ merged with more data), a data summary, diagnostics and provenance.
 from __future__ import annotations
 
 import os
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from densnav_data.artifact import read_artifact, write_artifact
 from densnav_data.errors import DensnavError
+from densnav_data.jsonable import jsonable
 from densnav_data.provenance import provenance as make_provenance
 from estimation.diagnostics import quadrature_nodes
 from estimation.dictionaries import Dictionary, dictionary_from_dict
+from estimation.discrete import DiscreteEDMD
 from estimation.duality import ProjectedOperators, pf_generators, weak_form_matrices
+from estimation.edmd import GeneratorEDMD
 from estimation.operators import ANALYTIC_MODELS, GeneratorOperators, VectorFieldOperators
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.statistics import SufficientStatistics
-
-if TYPE_CHECKING:
-    from estimation.discrete import DiscreteEDMD
-    from estimation.edmd import GeneratorEDMD
 
 __all__ = ["KIND", "MODES", "OperatorModel", "jsonable", "load_operators"]
 
@@ -152,10 +151,10 @@ class OperatorModel:
             "n_inputs": self.n_inputs,
             "n_features": self.dictionary.n_features,
             "convention": "L_j[i,k]: (grad psi_i . f_j) ~ sum_k L_j[i,k] psi_k; W_j = L_j M",
-            "data": jsonable(self.data),
-            "diagnostics": jsonable(self.diagnostics),
-            "settings": jsonable(self.settings),
-            "provenance": jsonable(self.provenance),
+            "data": jsonable(self.data, "string"),
+            "diagnostics": jsonable(self.diagnostics, "string"),
+            "settings": jsonable(self.settings, "string"),
+            "provenance": jsonable(self.provenance, "string"),
         }
         out = write_artifact(path, KIND, header, arrays, overwrite=overwrite)
         self.path = str(out)
@@ -176,22 +175,6 @@ class OperatorModel:
         return cls(dictionary, art.array("generators"), art.array("fields"), art.array("gram"),
                    statistics=stats, data=h.get("data"), diagnostics=h.get("diagnostics"),
                    settings=h.get("settings"), provenance=h.get("provenance"), path=str(path))
-
-
-def jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays (and non-finite floats, as strings) into JSON-safe values."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        v = float(obj)
-        return v if np.isfinite(v) else str(v)
-    return obj
 
 
 def load_operators(model: str, mode: str = "fields") -> GeneratorOperators:

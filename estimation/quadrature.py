@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 
 
@@ -29,18 +28,8 @@ class Quadrature:
 
 def box_quadrature(box: Box, nodes_per_dim: int) -> Quadrature:
     """Tensor Gauss-Legendre rule with ``nodes_per_dim`` nodes per axis on ``box``."""
-    if nodes_per_dim < 1:
-        raise DensnavError(f"quadrature: nodes_per_dim must be >= 1, got {nodes_per_dim}")
-    s, w = np.polynomial.legendre.leggauss(nodes_per_dim)
-    axes, weights = [], []
-    for a, b in zip(box.lo, box.hi, strict=True):
-        axes.append(0.5 * (b - a) * s + 0.5 * (a + b))
-        weights.append(0.5 * (b - a) * w)
-    mesh = np.meshgrid(*axes, indexing="ij")
-    wmesh = np.meshgrid(*weights, indexing="ij")
-    points = np.stack([m.ravel() for m in mesh], axis=1)
-    wts = np.prod(np.stack([m.ravel() for m in wmesh], axis=1), axis=1)
-    return Quadrature(points=points, weights=wts)
+    points, weights = box.rule(nodes_per_dim)
+    return Quadrature(points=points, weights=weights)
 
 
 def gram_matrix(features: Callable[[np.ndarray], np.ndarray], quad: Quadrature) -> np.ndarray:

@@ -186,9 +186,8 @@ def gaussian_pdf(center, std: float) -> Callable[[np.ndarray], np.ndarray]:
 def parse_initial(spec: str, box: Box) -> InitialStates:
     """Initial states from a CLI spec.
 
-    ``uniform``; ``gaussian:C1,C2,...,STD`` (centre then std; centre padded with zeros up to the
-    box dimension); or ``problem:PATH.toml`` (the ``[initial]`` density delta_0 of a navigation
-    problem file, via :mod:`synthesis.problem`).
+    ``uniform``; or ``gaussian:C1,C2,...,STD`` (centre then std; centre padded with zeros up to
+    the box dimension). The ``densnav collect`` command adds ``problem:PATH.toml``.
     """
     spec = spec.strip()
     if spec == "uniform":
@@ -211,15 +210,4 @@ def parse_initial(spec: str, box: Box) -> InitialStates:
             name="gaussian",
             settings={"center": center.tolist(), "std": vals[-1]},
         )
-    if spec.startswith("problem:"):
-        path = spec.split(":", 1)[1]
-        from synthesis.problem import NavigationProblem  # CLI-level convenience
-
-        problem = NavigationProblem.from_toml(path)
-        problem.box.check_dim(box.n, f"--initial {spec}")
-        return InitialStates(
-            box, problem.initial.pdf, name="problem", settings={"problem": str(path)}
-        )
-    raise DensnavError(
-        f"--initial {spec!r}: expected uniform, gaussian:C1,...,STD or problem:PATH.toml"
-    )
+    raise DensnavError(f"--initial {spec!r}: expected uniform or gaussian:C1,...,STD")

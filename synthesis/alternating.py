@@ -24,6 +24,7 @@ nonnegative (sequential linear programming).
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,16 +36,18 @@ from densnav_data.provenance import provenance
 from estimation.dictionaries import Dictionary, dictionary_from_dict, make_dictionary
 from estimation.operators import GeneratorOperators
 from estimation.quadrature import Quadrature, box_quadrature
-from synthesis.problem import NavigationProblem
-from synthesis.program import boundary_points
-from synthesis.stabilization import (
+from synthesis.absorbing import (
     AbsorbingSet,
     StabilizationResult,
-    _check_local,
-    _divergence,
-    _fields,
+    check_velocity_model,
     continuation_value,
+    model_divergence,
+    model_fields,
+    save_stabilized,
 )
+from synthesis.actuation import saturate
+from synthesis.problem import NavigationProblem
+from synthesis.program import boundary_points
 
 ALTERNATING_KEYS = ("kind", "u_dictionary", "radius", "gain", "budget", "iterations", "trust",
                     "circle_points", "disk_nodes", "quadrature_nodes", "grid", "initial_gain",
@@ -58,20 +61,22 @@ class PolynomialFeedback:
 
     def __init__(self, u_dictionary: Dictionary, theta: np.ndarray, u_max: np.ndarray,
                  nset: AbsorbingSet, objective_predicted: float = float("nan"),
-                 problem: dict[str, Any] | None = None) -> None:
+                 problem: dict[str, Any] | None = None,
+                 provenance: dict[str, Any] | None = None) -> None:
         self.u_dictionary = u_dictionary
         self.theta = np.asarray(theta, float)  # (m, P)
         self.u_max = np.asarray(u_max, float)
         self.nset = nset
         self.objective_predicted = float(objective_predicted)
         self.problem = problem or {}
+        self.provenance = dict(provenance or {})
 
     def raw(self, X: np.ndarray) -> np.ndarray:
         return self.u_dictionary.eval(np.atleast_2d(X)) @ self.theta.T
 
     def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, float))
-        U = np.clip(self.raw(X), -self.u_max, self.u_max)
+        U = saturate(self.raw(X), self.u_max)
         inside = self.nset.contains(X)
         if np.any(inside):
             U[inside] = self.nset.local(X[inside])
@@ -82,6 +87,10 @@ class PolynomialFeedback:
                 "theta": self.theta.tolist(), "u_max": self.u_max.tolist(),
                 "absorbing": self.nset.to_dict(), "objective_predicted": self.objective_predicted,
                 "problem": self.problem}
+
+    def save(self, path: str | Path, overwrite: bool = True) -> Path:
+        """Write the policy artifact (kind ``"stabilized_controller"``)."""
+        return save_stabilized(self, path, overwrite)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolynomialFeedback:
@@ -106,11 +115,11 @@ class _Model:
         q = Quadrature(np.concatenate([qb.points, qN.points]),
                        np.concatenate([qb.weights, -qN.weights]))
         Psi, G = dictionary.eval(q.points), dictionary.grad(q.points)
-        F = _fields(operators, q.points)
+        F = model_fields(operators, q.points)
         phi = u_dict.eval(q.points)
         m, P, D = F.shape[1] - 1, phi.shape[1], Psi.shape[1]
         S, a, nu = nset.circle(circle_points)
-        PS, FS, phiS = dictionary.eval(S), _fields(operators, S), u_dict.eval(S)
+        PS, FS, phiS = dictionary.eval(S), model_fields(operators, S), u_dict.eval(S)
         fnu = np.einsum("ljn,ln->lj", FS, nu)  # (L, m+1)
         Lpsi = np.einsum("qdn,qjn->jqd", G, F)  # (m+1, Q, D)
         wq = q.weights
@@ -239,7 +248,7 @@ def synthesize_alternating(
     if isinstance(dictionary, str):
         dictionary = make_dictionary(dictionary, problem.box)
     u_dict = make_dictionary(u_dictionary, problem.box)
-    _check_local(operators, problem)
+    check_velocity_model(operators, problem)
     rates = {round(-float(t.weight.coefficients[0]), 12) for t in problem.terms
              if t.weight.order == 1}
     w0s = {float(t.weight.derivatives_at_zero()[0]) for t in problem.terms}
@@ -258,7 +267,7 @@ def synthesize_alternating(
     # exact linear constraints on Theta: |u| <= u_max on the grid, no outflow, inflow into N
     phiG = u_dict.eval(Gp)
     Xb, Nb = boundary_points(problem.box, 2 * grid)
-    Fb = _fields(operators, Xb)
+    Fb = model_fields(operators, Xb)
     fb = np.einsum("bjn,bn->bj", Fb, Nb)
     phib = u_dict.eval(Xb)
     P = mod.P
@@ -278,8 +287,8 @@ def synthesize_alternating(
     if multiplier is not None:
         y = Gp - nset.center
         r2 = np.einsum("ij,ij->i", y, y)
-        FG = _fields(operators, Gp)
-        divF = _divergence(operators, Gp)
+        FG = model_fields(operators, Gp)
+        divF = model_divergence(operators, Gp)
         gphi = u_dict.grad(Gp)  # (G, P, n)
         Rm = np.empty((Gp.shape[0], m, P))
         for j in range(m):

@@ -19,93 +19,30 @@ Position-level laws act on the first ``n_pos`` coordinates. For a force-actuated
 the force tracks it, ``u = sat(k_v (v_d - q'))`` (for the proportional law this is the PD law
 ``sat(k_v (k (c - q) - q'))``).
 
-Targets and obstacles come from a problem with :func:`targets_from_problem` and
-:func:`obstacles_from_problem`, or are given directly; :func:`make_baseline` builds any baseline
+Targets and obstacles (shapes of :mod:`densnav_data.geometry` in position space) come from a
+problem with :func:`targets_from_problem` and :func:`obstacles_from_problem`, or are given
+directly; :func:`make_baseline` builds any baseline
 by name from a :class:`~synthesis.problem.NavigationProblem`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from densnav_data.geometry import Shape, as_rows
+from synthesis.actuation import RobotKind, saturate
+from synthesis.actuation import robot_kind as robot_kind_of
+from synthesis.problem import NavigationProblem
+from synthesis.regions import Region
 
 WeightFn = Callable[[float], np.ndarray]
 
 
-# --------------------------------------------------------------------------------------------
-# obstacle geometry in position space
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DiskObstacle:
-    """A disk (ball) ``||q - center|| <= radius`` in position space."""
-
-    center: tuple[float, ...]
-    radius: float
-    name: str = "disk"
-
-    def distance(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distance (N,) from the rows of Q (N, p) to the set (0 inside) and its gradient (N, p).
-
-        The gradient is the outward unit normal direction (0 at the centre)."""
-        c = np.asarray(self.center, dtype=float)
-        diff = Q - c
-        r = np.linalg.norm(diff, axis=1)
-        d = np.maximum(r - self.radius, 0.0)
-        g = np.divide(diff, r[:, None], out=np.zeros_like(diff), where=r[:, None] > 0)
-        return d, g
-
-    def contains(self, Q: np.ndarray) -> np.ndarray:
-        c = np.asarray(self.center, dtype=float)
-        return np.linalg.norm(Q - c, axis=1) <= self.radius
-
-
-@dataclass(frozen=True)
-class BoxObstacle:
-    """An axis-aligned box ``lo <= q <= hi`` in position space."""
-
-    lo: tuple[float, ...]
-    hi: tuple[float, ...]
-    name: str = "box"
-
-    def distance(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Euclidean distance (N,) to the box (0 inside) and its gradient (N, p).
-
-        The distance to a convex set is C^1 outside it: grad d = (q - proj(q)) / d."""
-        lo = np.asarray(self.lo, dtype=float)
-        hi = np.asarray(self.hi, dtype=float)
-        diff = Q - np.clip(Q, lo, hi)
-        d = np.linalg.norm(diff, axis=1)
-        g = np.divide(diff, d[:, None], out=np.zeros_like(diff), where=d[:, None] > 0)
-        return d, g
-
-    def contains(self, Q: np.ndarray) -> np.ndarray:
-        return np.all((Q >= np.asarray(self.lo)) & (Q <= np.asarray(self.hi)), axis=1)
-
-
-Obstacle = DiskObstacle | BoxObstacle
-
-
-# --------------------------------------------------------------------------------------------
-# shared helpers
-# --------------------------------------------------------------------------------------------
-def saturate(U: np.ndarray, u_max: float | np.ndarray) -> np.ndarray:
-    """Componentwise saturation ``clip(U, -u_max, u_max)`` with NaN mapped to 0."""
-    u_max = np.asarray(u_max, dtype=float)
-    return np.clip(np.nan_to_num(U, nan=0.0, posinf=0.0, neginf=0.0), -u_max, u_max)
-
-
-def _as_states(X: np.ndarray, n: int, who: str) -> np.ndarray:
-    X = np.asarray(X, dtype=float)
-    if X.ndim == 1:
-        X = X[None, :]
-    if X.ndim != 2 or X.shape[1] != n:
-        raise DensnavError(f"{who}: expected states of shape (N, {n}), got {X.shape}")
-    return X
+Obstacle = Shape  # a shape of densnav_data.geometry in position space (Ball or Box)
 
 
 class _Baseline:
@@ -117,8 +54,9 @@ class _Baseline:
         (K, p) candidate target positions (p = n_pos).
     u_max
         Componentwise input bound (scalar or (m,)).
-    n_state
-        State dimension n: ``p`` (velocity robot) or ``2 p`` (force robot, x = (q, q')).
+    robot_kind
+        ``"velocity"`` (x = q, n = p) or ``"force"`` (x = (q, q'), n = 2 p): see
+        :mod:`synthesis.actuation`.
     weights
         ``weights(t) -> (K,)`` the importance of each target at time t; None: target 0 always.
     velocity_gain
@@ -132,7 +70,7 @@ class _Baseline:
         targets: np.ndarray,
         u_max: float | Sequence[float],
         *,
-        n_state: int | None = None,
+        robot_kind: str | RobotKind = "velocity",
         weights: WeightFn | None = None,
         velocity_gain: float = 5.0,
     ) -> None:
@@ -141,12 +79,8 @@ class _Baseline:
             raise DensnavError(f"{self.name}: targets must be a finite (K, p) array, got {T!r}")
         self.targets = T
         self.n_pos = T.shape[1]
-        self.n_state = int(n_state) if n_state is not None else self.n_pos
-        if self.n_state not in (self.n_pos, 2 * self.n_pos):
-            raise DensnavError(
-                f"{self.name}: state dimension {self.n_state} is neither the target dimension "
-                f"{self.n_pos} (velocity robot) nor twice it (force robot)"
-            )
+        self.robot_kind = robot_kind_of(robot_kind)
+        self.n_state = self.robot_kind.n_state(self.n_pos)
         self.u_max = np.broadcast_to(np.asarray(u_max, dtype=float), (self.n_pos,)).copy()
         if np.any(self.u_max <= 0):
             raise DensnavError(f"{self.name}: u_max must be > 0, got {u_max}")
@@ -155,7 +89,7 @@ class _Baseline:
 
     @property
     def force_actuated(self) -> bool:
-        return self.n_state == 2 * self.n_pos
+        return self.robot_kind.order == 2
 
     def target(self, t: float | None) -> np.ndarray:
         """The highest-weight target at time ``t`` (target 0 when no weights are given)."""
@@ -168,7 +102,7 @@ class _Baseline:
         raise NotImplementedError
 
     def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
-        X = _as_states(X, self.n_state, self.name)
+        X = as_rows(X, self.n_state, self.name)
         goal = self.target(t)
         Q = X[:, : self.n_pos]
         V = self.velocity(Q, goal)
@@ -347,54 +281,20 @@ def _attr(obj: Any, *names: str) -> Any:
     return None
 
 
-def _region_dict(region: Any) -> dict[str, Any]:
-    if isinstance(region, dict):
-        return region
-    for meth in ("to_dict", "spec"):
-        f = getattr(region, meth, None)
-        if callable(f):
-            d = f()
-            if isinstance(d, dict):
-                return d
-    return {k: getattr(region, k) for k in ("kind", "center", "radius", "lo", "hi", "name",
-                                            "parts", "boxes") if hasattr(region, k)}
+def obstacles_from_region(region: Region, n_pos: int) -> list[Obstacle]:
+    """The position-space obstacle of one unsafe region (its shape in the first n_pos
+    coordinates)."""
+    return [region.shape.leading(n_pos)]
 
 
-def obstacles_from_region(region: Any, n_pos: int) -> list[Obstacle]:
-    """Position-space obstacles of one unsafe region (disk, box, or a union of boxes/disks)."""
-    d = _region_dict(region)
-    name = str(d.get("name") or d.get("kind") or "unsafe")
-    parts = d.get("parts") or d.get("boxes") or d.get("members")
-    if parts:
-        out: list[Obstacle] = []
-        for p in parts:
-            out.extend(obstacles_from_region(p, n_pos))
-        return out
-    kind = str(d.get("kind", "")).lower()
-    if d.get("center") is not None and d.get("radius") is not None and kind in ("", "disk", "ball"):
-        center = tuple(np.asarray(d["center"], float)[:n_pos])
-        return [DiskObstacle(center, float(d["radius"]), name)]
-    if d.get("lo") is not None and d.get("hi") is not None:
-        lo = np.asarray(d["lo"], float)
-        hi = np.asarray(d["hi"], float)
-        return [BoxObstacle(tuple(lo[:n_pos]), tuple(hi[:n_pos]), name)]
-    raise DensnavError(f"baselines: cannot read the geometry of unsafe region {name!r} ({d!r})")
-
-
-def obstacles_from_problem(problem: Any) -> list[Obstacle]:
+def obstacles_from_problem(problem: NavigationProblem) -> list[Obstacle]:
     """The unsafe regions of ``problem`` as position-space obstacles."""
-    n_pos = position_dims(problem)
-    out: list[Obstacle] = []
-    for region in getattr(problem, "unsafe", []) or []:
-        out.extend(obstacles_from_region(region, n_pos))
-    return out
+    return [region.shape.leading(problem.n_positions) for region in problem.unsafe]
 
 
-def position_dims(problem: Any) -> int:
+def position_dims(problem: NavigationProblem) -> int:
     """Number of position coordinates: n for a velocity robot, n/2 for the force robot."""
-    n = int(problem.box.n)
-    robot = str(getattr(problem, "robot", "velocity") or "velocity")
-    return n // 2 if "force" in robot or "double" in robot else n
+    return problem.n_positions
 
 
 def targets_from_problem(problem: Any, grid: int = 201) -> np.ndarray:
@@ -438,10 +338,6 @@ def weights_from_problem(problem: Any) -> WeightFn:
     return weights
 
 
-def _u_max_of(problem: Any) -> np.ndarray:
-    return np.asarray(problem.u_max, dtype=float)
-
-
 BASELINES: dict[str, type[_Baseline]] = {
     "proportional": ProportionalPolicy,
     "potential-field": PotentialFieldPolicy,
@@ -459,11 +355,11 @@ def make_baseline(name: str, problem: Any, **options: Any) -> _Baseline:
         cls = BASELINES[name]
     except KeyError:
         raise DensnavError(f"unknown baseline {name!r}; choose from {sorted(BASELINES)}") from None
-    kwargs: dict[str, Any] = {"n_state": problem.box.n}
+    kwargs: dict[str, Any] = {"robot_kind": problem.robot_kind}
     targets = targets_from_problem(problem)
     if len(targets) > 1:
         kwargs["weights"] = weights_from_problem(problem)
     if cls is not ProportionalPolicy:
         kwargs["obstacles"] = obstacles_from_problem(problem)
     kwargs.update(options)
-    return cls(targets, _u_max_of(problem), **kwargs)
+    return cls(targets, problem.u_max, **kwargs)

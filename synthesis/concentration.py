@@ -16,32 +16,80 @@ cheaper to evaluate in long rollouts).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from estimation.adaptive import concentrated_dictionary, refined_points
-from estimation.dictionaries import Dictionary, OrthonormalDictionary, RBFDictionary
+from estimation.adaptive import objective_peaks, refined_points
+from estimation.dictionaries import Dictionary, OrthonormalDictionary
 from estimation.operators import GeneratorOperators
+from estimation.rbf import RBFDictionary, multiresolution_rbf, patch_centers
+from synthesis.absorbing import AbsorbingSet, StabilizedController
 from synthesis.controller import DensityController
 from synthesis.problem import NavigationProblem
 from synthesis.program import NavigationProgram, build_program
 from synthesis.solve import OK_STATUSES, SynthesisResult, solve_program
 
-__all__ = ["add_pointwise_rows", "synthesize_concentrated", "fold_orthonormal",
-           "spread_initial_mass"]
+__all__ = ["add_pointwise_rows", "concentrated_dictionary", "fold_orthonormal",
+           "spread_initial_mass", "synthesize_concentrated"]
 
 
-def program_options(**options: Any) -> dict[str, Any]:
-    """``options`` plus the face condition these programs were measured with
-    (``boundary_flux="outflow"``: no outflow, DESIGN section 5), when build_program has it."""
-    import inspect
+def concentrated_dictionary(
+    problem: NavigationProblem,
+    *,
+    levels: Sequence[float] = (0.1, 0.05),
+    coarse: int = 10,
+    half: int = 1,
+    peaks: int = 1,
+    include_equilibrium: bool = False,
+    orthonormal: bool = True,
+    quadrature_nodes: int | None = None,
+) -> RBFDictionary | OrthonormalDictionary:
+    """The multi-resolution dictionary for a navigation problem (peaks of its objective).
 
-    if "boundary_flux" in inspect.signature(build_program).parameters:
-        options.setdefault("boundary_flux", "outflow")
-    return options
+    Parameters
+    ----------
+    problem
+        Uses ``box``, ``terms`` (``basis(X)``, ``weight.integral()`` or ``weight.value``),
+        ``equilibrium``.
+    levels, coarse, half
+        See :func:`estimation.rbf.multiresolution_rbf`.
+    peaks
+        Number of objective peaks refined.
+    include_equilibrium
+        Add a patch at the equilibrium too (for the stabilised programs).
+    orthonormal
+        Wrap in :class:`OrthonormalDictionary` (Gram by ``quadrature_nodes`` Gauss nodes,
+        default ``max(40, 5 * max width / finest level)``).
+    """
+    box = problem.box
+
+    def integrated(X: np.ndarray) -> np.ndarray:
+        out = np.zeros(X.shape[0])
+        for term in problem.terms:
+            w = term.weight
+            wint = float(w.integral()) if hasattr(w, "integral") else 1.0
+            out += wint * np.asarray(term.basis(X), dtype=float)
+        return out
+
+    P = objective_peaks(integrated, box, count=peaks)
+    base = multiresolution_rbf(box, P, coarse=coarse, levels=levels, half=half)
+    if include_equilibrium and levels:
+        # a 3^n patch at the equilibrium at the middle level
+        mid = float(levels[len(levels) // 2])
+        E = patch_centers(np.asarray(problem.equilibrium, dtype=float), mid, 1, box)
+        k = E.shape[0] + base.centers.shape[0]
+        base = RBFDictionary(box, np.concatenate([base.centers, E]),
+                             np.concatenate([base.widths, np.full(E.shape[0], mid)]),
+                             constant=True, label=f"rbf:custom,k={k}")
+    if not orthonormal:
+        return base
+    finest = float(np.min(base.widths))
+    q = quadrature_nodes or int(max(40, np.ceil(5.0 * float(np.max(box.widths)) / finest)))
+    return OrthonormalDictionary(base, quadrature_nodes=q)
 
 
 def add_pointwise_rows(program: NavigationProgram, points: np.ndarray, tag: str = "refined"
@@ -120,14 +168,14 @@ def synthesize_concentrated(
     capture_gain: float = 2.0,
     program_hook: Any = None,
 ) -> SynthesisResult:
-    """Solve the navigation program on the concentrated dictionary of :mod:`estimation.adaptive`.
+    """The navigation program solved on the concentrated dictionary.
 
     Parameters
     ----------
     problem, operators, solver
         As for :func:`synthesis.synthesize`.
     dictionary
-        Default :func:`estimation.adaptive.concentrated_dictionary` with ``levels``, ``half``,
+        Default :func:`concentrated_dictionary` with ``levels``, ``half``,
         ``coarse``.
     per_width
         Collocation points per finest width around every narrow centre.
@@ -153,7 +201,7 @@ def synthesize_concentrated(
         cannot resolve velocities of order 1e-3, and with u = rho_bar / rho the parked mass
         creeps (|u| ~ 2e-3) and loses ~2 % of J over T = 500 (measured: narrow 0.951 without,
         see the notes). The controller is then a
-        :class:`synthesis.stabilization.StabilizedController` (save with ``save_policy``).
+        :class:`synthesis.absorbing.StabilizedController`.
     program_hook
         Optional callable ``hook(program)`` run after assembly (used by the stabilised
         variants to add their rows).
@@ -167,7 +215,7 @@ def synthesize_concentrated(
         quadrature_nodes = 48 if finest is None else int(
             max(48, np.ceil(6.0 * float(np.max(problem.box.widths)) / (2.0 * finest))))
     program = build_program(problem, operators, dictionary,
-                            **program_options(grid=grid, quadrature_nodes=quadrature_nodes))
+                            grid=grid, quadrature_nodes=quadrature_nodes)
     extra = refined_points(problem.box, base, per_width) if isinstance(base, RBFDictionary) \
         else np.zeros((0, problem.n_dims))
     add_pointwise_rows(program, extra)
@@ -197,8 +245,6 @@ def synthesize_concentrated(
                                   info={"status": sol.status, "solver": solver,
                                         "synthesis_dictionary": dictionary.spec})
     if capture and finest is not None:
-        from synthesis.stabilization import AbsorbingSet, StabilizedController
-
         G = program.grid
         star = G[int(np.argmax(dictionary.eval(G) @ rho))]
         hold = AbsorbingSet(star, finest, float(capture_gain), u_max)

@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.artifact import read_artifact, write_artifact
+from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance as make_provenance
 from estimation.dictionaries import Dictionary, dictionary_from_dict
+from synthesis.actuation import saturate
 
 
 class DensityController:
@@ -98,7 +99,7 @@ class DensityController:
             raise DensnavError("controller: state holds NaN or Inf")
         rho, bar = self.densities(X)
         U = bar / np.maximum(rho, self.floor)[:, None]
-        U = np.clip(U, -self.u_max_vector, self.u_max_vector)
+        U = saturate(U, self.u_max_vector)
         return U[0] if single else U
 
     # ------------------------------------------------------------------ artifact
@@ -121,7 +122,11 @@ class DensityController:
     @classmethod
     def load(cls, path: str | os.PathLike) -> DensityController:
         """Read a controller artifact written by :meth:`save`."""
-        art = read_artifact(path, "controller")
+        return cls.from_artifact(read_artifact(path, "controller"))
+
+    @classmethod
+    def from_artifact(cls, art: Artifact) -> DensityController:
+        """The controller held by an artifact of kind ``"controller"``."""
         h = art.header
         try:
             dictionary = dictionary_from_dict(h["dictionary"])
@@ -129,7 +134,7 @@ class DensityController:
                        h.get("problem"), h.get("objective_predicted"), h.get("provenance"),
                        h.get("info"))
         except KeyError as exc:
-            raise DensnavError(f"{path}: controller header is missing {exc}") from exc
+            raise DensnavError(f"{art.path}: controller header is missing {exc}") from exc
 
     def __repr__(self) -> str:
         return (f"DensityController({self.dictionary.spec}, m={self.n_inputs}, u_max={self.u_max}, "

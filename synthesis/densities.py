@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from densnav_data.geometry import Box
+from densnav_data.geometry import Box, as_rows
 from estimation.quadrature import box_quadrature
-from synthesis.spec import as_rows, check_keys, kind_of, number, vector
+from synthesis.spec import check_keys, kind_of, number, vector
 
 INITIAL_KINDS = ("bump", "gaussian", "uniform", "samples")
 

@@ -1,7 +1,8 @@
 """The objective m(x, t) = sum_i w_i(t) b_i(x) (Assumptions 1 and 2 of the paper).
 
 Spatial bases ``b_i``: ``gaussian`` (amplitude exp(-scale ||x - c||^2)), ``polynomial``
-(sum of coefficient * x^power), ``disk`` and ``box`` indicators.
+(sum of coefficient * x^power), ``disk`` and ``box`` indicators (of the shapes of
+:mod:`densnav_data.geometry`).
 
 Temporal weights ``w_i`` solve a linear ODE (Assumption 2). Every weight is held as a linear
 state-space system ``s' = F s``, ``s(0) = s0``, ``w = e . s``, which gives its order K (the ODE
@@ -21,8 +22,8 @@ import numpy as np
 import scipy.linalg
 
 from densnav_data.errors import DensnavError
-from densnav_data.geometry import Box
-from synthesis.spec import as_rows, check_keys, kind_of, number, vector
+from densnav_data.geometry import Ball, Box, as_rows
+from synthesis.spec import check_keys, kind_of, number, vector
 
 BASIS_KINDS = ("gaussian", "polynomial", "disk", "box")
 WEIGHT_KINDS = ("exp", "cos", "sin", "exp_cos", "exp_sin", "sum", "product", "ode")
@@ -107,22 +108,28 @@ class PolynomialBasis(Basis):
 
 
 @dataclass
-class DiskBasis(Basis):
-    """Indicator of the ball ``||x - center|| <= radius`` (times ``amplitude``)."""
+class IndicatorBasis(Basis):
+    """Indicator of a shape (a ``disk`` / ball or a ``box``) times ``amplitude``."""
 
-    center: np.ndarray
-    radius: float
+    shape: Ball | Box
     amplitude: float = 1.0
-    kind = "disk"
+
+    @property
+    def kind(self) -> str:  # type: ignore[override]
+        return self.shape.kind
 
     @property
     def n(self) -> int:  # type: ignore[override]
-        return self.center.shape[0]
+        return self.shape.n
+
+    @property
+    def center(self) -> np.ndarray | None:
+        """The centre the indicator is radially symmetric about (a disk's), else None."""
+        return self.shape.radial_center
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
-        X = as_rows(X, self.n, "disk basis")
-        inside = np.sum((X - self.center) ** 2, axis=1) <= self.radius**2
-        return self.amplitude * inside.astype(float)
+        X = as_rows(X, self.n, f"{self.kind} basis")
+        return self.amplitude * self.shape.contains(X).astype(float)
 
     @property
     def max_abs(self) -> float:
@@ -133,39 +140,7 @@ class DiskBasis(Basis):
         return False
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "disk", "center": self.center.tolist(), "radius": self.radius,
-                "amplitude": self.amplitude}
-
-
-@dataclass
-class BoxBasis(Basis):
-    """Indicator of the box ``lo <= x <= hi`` (times ``amplitude``)."""
-
-    lo: np.ndarray
-    hi: np.ndarray
-    amplitude: float = 1.0
-    kind = "box"
-
-    @property
-    def n(self) -> int:  # type: ignore[override]
-        return self.lo.shape[0]
-
-    def __call__(self, X: np.ndarray) -> np.ndarray:
-        X = as_rows(X, self.n, "box basis")
-        inside = np.all((X >= self.lo) & (X <= self.hi), axis=1)
-        return self.amplitude * inside.astype(float)
-
-    @property
-    def max_abs(self) -> float:
-        return abs(self.amplitude)
-
-    @property
-    def smooth(self) -> bool:
-        return False
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"kind": "box", "lo": self.lo.tolist(), "hi": self.hi.tolist(),
-                "amplitude": self.amplitude}
+        return {"kind": self.kind, **self.shape.to_dict(), "amplitude": self.amplitude}
 
 
 def parse_basis(d: dict[str, Any], box: Box, where: str) -> Basis:
@@ -198,13 +173,14 @@ def parse_basis(d: dict[str, Any], box: Box, where: str) -> Basis:
         if not box.contains(c[None, :])[0]:
             raise DensnavError(
                 f"{where}.center: {c.tolist()} lies outside the domain {box.to_dict()}")
-        return DiskBasis(c, number(d["radius"], f"{where}.radius", positive=True),
-                         number(d.get("amplitude", 1.0), f"{where}.amplitude"))
+        return IndicatorBasis(Ball(tuple(c), number(d["radius"], f"{where}.radius", positive=True)),
+                              number(d.get("amplitude", 1.0), f"{where}.amplitude"))
     check_keys(d, ("kind", "lo", "hi", "amplitude"), where, ("lo", "hi"))
     lo, hi = vector(d["lo"], n, f"{where}.lo"), vector(d["hi"], n, f"{where}.hi")
     if np.any(lo >= hi):
         raise DensnavError(f"{where}: need lo < hi, got lo={lo.tolist()}, hi={hi.tolist()}")
-    return BoxBasis(lo, hi, number(d.get("amplitude", 1.0), f"{where}.amplitude"))
+    return IndicatorBasis(Box(tuple(lo), tuple(hi)),
+                          number(d.get("amplitude", 1.0), f"{where}.amplitude"))
 
 
 # ----------------------------------------------------------------------------- weights

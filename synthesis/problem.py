@@ -13,14 +13,16 @@ from typing import Any
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from densnav_data.geometry import Box
+from densnav_data.geometry import Box, as_rows
+from densnav_data.jsonable import jsonable
+from synthesis.actuation import RobotKind, kind_of_robot, u_max_array
 from synthesis.densities import InitialDensity, parse_initial
 from synthesis.objective import ObjectiveTerm, parse_term
 from synthesis.regions import Region, parse_region
-from synthesis.spec import as_rows, check_keys, number, vector
+from synthesis.spec import check_keys, number, vector
 
-TOP_KEYS = ("name", "description", "robot", "equilibrium", "u_max", "domain", "initial",
-            "objective", "unsafe", "synthesis", "stabilization", "evaluation")
+TOP_KEYS = ("name", "description", "robot", "robot_kind", "equilibrium", "u_max", "domain",
+            "initial", "objective", "unsafe", "synthesis", "stabilization", "evaluation")
 SYNTHESIS_KEYS = ("dictionary", "solver", "grid", "boundary_points", "quadrature_nodes", "floor",
                   "ridge", "orthonormalize", "certificate", "boundary_flux")
 EVALUATION_KEYS = ("horizon", "control_dt", "n_rollouts", "seed")
@@ -32,9 +34,11 @@ class NavigationProblem:
     Attributes
     ----------
     name, robot : str
+    robot_kind : RobotKind (velocity or force; :mod:`synthesis.actuation`)
     box : Box
     equilibrium : (n,) array
-    u_max : float or (m,) array
+    n_inputs : int, m (one input per position coordinate)
+    u_max : (m,) array (a number in the file is broadcast)
     initial : InitialDensity (``pdf``, ``sample``, ``mass``)
     terms : list[ObjectiveTerm] (each ``.basis(X)``, ``.weight.value(t)``, ``.order``)
     unsafe : list[Region] (each ``.contains(X)``, ``.gamma``, ``.name``)
@@ -59,13 +63,19 @@ class NavigationProblem:
         if not self.box.contains(self.equilibrium[None])[0]:
             raise DensnavError(f"{source}: equilibrium {self.equilibrium.tolist()} lies outside "
                                f"the domain {self.box.to_dict()}")
+        kind = spec.get("robot_kind")
+        self.robot_kind: RobotKind = kind_of_robot(self.robot, None if kind is None else str(kind),
+                                                   f"{source}: robot_kind")
+        self.n_inputs = self.robot_kind.n_inputs(n)
         um = spec["u_max"]
         if isinstance(um, list):
-            self.u_max: float | np.ndarray = vector(um, None, f"{source}: u_max")
-            if np.any(self.u_max <= 0):
-                raise DensnavError(f"{source}: u_max must be > 0, got {um!r}")
+            um = vector(um, None, f"{source}: u_max")
+            if np.any(um <= 0):
+                raise DensnavError(f"{source}: u_max must be > 0, got {spec['u_max']!r}")
         else:
-            self.u_max = number(um, f"{source}: u_max", positive=True)
+            um = number(um, f"{source}: u_max", positive=True)
+        self.u_max: np.ndarray = u_max_array(um, self.n_inputs, f"{source}: u_max")
+        self._u_max_scalar = not isinstance(spec["u_max"], list)
         self.initial: InitialDensity = parse_initial(spec["initial"], self.box,
                                                      f"{source}: initial", base_dir)
         if self.initial.mass <= 0:
@@ -114,22 +124,32 @@ class NavigationProblem:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON/TOML-able specification (as given, validated)."""
-        return _plain(self._spec)
+        return jsonable(self._spec)
 
     # ------------------------------------------------------------------ properties
     @property
     def n_dims(self) -> int:
         return self.box.n
 
+    @property
+    def n_positions(self) -> int:
+        """Position coordinates p (the first p state coordinates): n, or n / 2 for force."""
+        return self.robot_kind.n_positions(self.n_dims)
+
+    @property
+    def u_max_as_given(self) -> float | list[float]:
+        """u_max as the problem file states it (a number or a list), for reports."""
+        return float(self.u_max[0]) if self._u_max_scalar else self.u_max.tolist()
+
     def u_max_vector(self, m: int) -> np.ndarray:
-        """u_max as an (m,) array (a scalar bound is broadcast)."""
-        u = np.asarray(self.u_max, dtype=float).reshape(-1)
-        if u.size == 1:
-            return np.full(m, float(u[0]))
-        if u.size != m:
-            raise DensnavError(
-                f"{self.source}: u_max has {u.size} entries, the model has {m} inputs")
-        return u
+        """u_max for a model with ``m`` inputs: :attr:`u_max` when m is the robot's input count;
+        a bound given as one number also serves any other m."""
+        if m == self.n_inputs:
+            return self.u_max.copy()
+        if self._u_max_scalar:
+            return np.full(m, float(self.u_max[0]))
+        raise DensnavError(
+            f"{self.source}: u_max has {self.u_max.size} entries, the model has {m} inputs")
 
     def weights(self, t: np.ndarray | float) -> np.ndarray:
         """w_i(t) for all terms, shape (len(t), n_terms)."""
@@ -156,15 +176,3 @@ class NavigationProblem:
     def __repr__(self) -> str:
         return (f"NavigationProblem(name={self.name!r}, n={self.n_dims}, terms={len(self.terms)}, "
                 f"unsafe={len(self.unsafe)}, u_max={self.u_max})")
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj

@@ -42,6 +42,7 @@ import scipy.linalg
 import scipy.optimize
 
 from densnav_data.errors import DensnavError
+from synthesis.actuation import saturate
 
 FieldsFn = Callable[[np.ndarray], np.ndarray]
 Policy = Callable[[np.ndarray, float], np.ndarray]
@@ -108,15 +109,6 @@ def _attr(obj: Any, *names: str) -> Any:
 # --------------------------------------------------------------------------- dynamics
 
 
-def _u_max_vector(problem: Any, m: int) -> np.ndarray:
-    u = np.asarray(problem.u_max, dtype=float).reshape(-1)
-    if u.size == 1:
-        return np.full(m, float(u[0]))
-    if u.size != m:
-        raise DensnavError(f"reference: u_max has {u.size} entries, the dynamics have {m} inputs")
-    return u
-
-
 def _single_integrator_fields(n: int) -> FieldsFn:
     def fields(X: np.ndarray) -> np.ndarray:
         F = np.zeros((X.shape[0], n + 1, n))
@@ -129,11 +121,11 @@ def _single_integrator_fields(n: int) -> FieldsFn:
 def _default_fields(problem: Any, fields_fn: FieldsFn | None) -> FieldsFn:
     if fields_fn is not None:
         return fields_fn
-    robot = str(getattr(problem, "robot", "velocity"))
-    if robot == "velocity":
+    if problem.robot_kind.order == 1:
         return _single_integrator_fields(problem.box.n)
     raise DensnavError(
-        f"reference: robot {robot!r} has no built-in model; pass fields_fn (X -> (N, m+1, n))"
+        f"reference: robot {problem.robot!r} ({problem.robot_kind.name}) has no built-in model; "
+        "pass fields_fn (X -> (N, m+1, n))"
     )
 
 
@@ -436,7 +428,7 @@ def _tracking_policy(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndar
 
     def policy(X: np.ndarray, t: float) -> np.ndarray:
         k = int(np.clip(np.searchsorted(edges, t, side="right") - 1, 0, len(peaks) - 1))
-        return np.clip(U_ff[k] - (X - peaks[k]) @ Kfb.T, -u_max, u_max)
+        return saturate(U_ff[k] - (X - peaks[k]) @ Kfb.T, u_max)
 
     return policy
 
@@ -487,8 +479,8 @@ def _feedback_rollout(policy: Policy, A: np.ndarray, a: np.ndarray, B: np.ndarra
         w_nodes = np.stack([w(t_nodes.ravel()).reshape(t_nodes.shape) for w in weights])
         acc = np.zeros((R, m))
         for i in range(steps):
-            u = np.clip(np.asarray(policy(x, edges[k] + i * dt), dtype=float).reshape(R, m),
-                        -u_max, u_max)
+            u = saturate(np.asarray(policy(x, edges[k] + i * dt), dtype=float).reshape(R, m),
+                         u_max)
             Xn = np.concatenate([x @ En + u @ Gn + gn for En, Gn, gn in nodes])  # (2R, n)
             for w_i, b in zip(w_nodes, bases, strict=True):
                 vals = np.asarray(b(Xn), dtype=float).reshape(len(nodes), R)
@@ -523,7 +515,7 @@ def _steer_controls(X0: np.ndarray, waypoints: list[np.ndarray] | np.ndarray,
     for k in range(K):
         h = edges[k + 1] - edges[k]
         target = W[rows, stage]
-        u = np.clip((target - x) / h, -u_max, u_max)
+        u = saturate((target - x) / h, u_max)
         U[:, k] = u
         x = x + h * u
         done = np.max(np.abs(target - x), axis=1) < 1e-9
@@ -592,7 +584,7 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
     terms = _terms(problem)
     A, a, B = _identify_linear(fields_fn, box)
     n, m = B.shape
-    u_vec = _u_max_vector(problem, m)
+    u_vec = problem.u_max_vector(m)
     u_max = u_vec if m == n else float(u_vec.min())
     span = float(np.max(box.widths)) / float(u_vec.min())
     edges = _time_grid(T_end, span, n_fine, growth, _interval_cap(terms))
@@ -671,7 +663,7 @@ def _transcribe(problem: Any, X0: np.ndarray, T_end: float, fields_fn: FieldsFn,
     best_U = np.zeros((R, K * m))
 
     def admissible(X: np.ndarray) -> np.ndarray:
-        ok = box.contains(X, tol=1e-6)
+        ok = box.contains(X, grow=1e-6)
         for reg in hard:
             ok &= ~np.asarray(reg.contains(X))
         return ok
@@ -783,7 +775,7 @@ def reference_objective(
     feas = np.ones(R, dtype=bool)
 
     A, a, B = _identify_linear(fields_fn, box)
-    u_max = _u_max_vector(problem, B.shape[1])
+    u_max = problem.u_max_vector(B.shape[1])
     closed_ok = method != "transcription" and _is_single_integrator(A, a, B)
     centers = [_radial_center(tm, box) for tm in terms] if closed_ok else [None]
     closed_ok = closed_ok and all(c is not None for c in centers)

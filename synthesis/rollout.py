@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from estimation.operators import single_integrator
 from synthesis.problem import NavigationProblem
 
 FieldsFn = Callable[[np.ndarray], np.ndarray]
@@ -104,8 +105,6 @@ def monte_carlo_objective(
     fields_fn
         Vector fields; default the single integrator x' = u of the problem's dimension.
     """
-    from estimation.operators import single_integrator
-
     X = np.array(X0, dtype=float, ndmin=2)
     if X.shape[1] != problem.n_dims:
         raise DensnavError(f"monte_carlo_objective: X0 has {X.shape[1]} columns, problem "

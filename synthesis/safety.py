@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from densnav_data.errors import DensnavError
-from synthesis.baselines import obstacles_from_region, position_dims
+from synthesis.actuation import saturate
+from synthesis.problem import NavigationProblem
 
 Policy = Callable[[np.ndarray, float], np.ndarray]
 
@@ -93,27 +94,25 @@ class BarrierFilter:
         barrier is not implemented), or non-positive ``alpha``.
     """
 
-    def __init__(self, policy: Policy, problem: Any, *, alpha: float = 5.0,
+    def __init__(self, policy: Policy, problem: NavigationProblem, *, alpha: float = 5.0,
                  margin: float = 0.01) -> None:
         if alpha <= 0 or margin < 0:
             raise DensnavError(f"safety filter: alpha must be > 0 and margin >= 0, got "
                                f"alpha={alpha}, margin={margin}")
-        if position_dims(problem) != problem.box.n:
+        if problem.robot_kind.order != 1:
             raise DensnavError("safety filter: the barrier condition n . u >= -alpha h is for "
                                "the velocity robot (x' = u); the force robot is not supported")
-        n_pos = position_dims(problem)
-        self.obstacles = [obs for region in (problem.unsafe or []) if float(region.gamma) == 0.0
-                          for obs in obstacles_from_region(region, n_pos)]
+        hard = [region for region in problem.unsafe if float(region.gamma) == 0.0]
+        self.names = [region.name for region in hard]
+        self.obstacles = [region.shape for region in hard]
         self.policy = policy
         self.alpha = float(alpha)
         self.margin = float(margin)
-        self.u_max = np.broadcast_to(np.asarray(problem.u_max, dtype=float),
-                                     (problem.box.n,)).copy()
+        self.u_max = problem.u_max.copy()
 
     def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
-        U = np.clip(np.asarray(self.policy(X, t), dtype=float).reshape(X.shape), -self.u_max,
-                    self.u_max)
+        U = saturate(np.asarray(self.policy(X, t), dtype=float).reshape(X.shape), self.u_max)
         if not self.obstacles:
             return U
         normals, offsets = [], []
@@ -133,5 +132,5 @@ class BarrierFilter:
         """Settings for provenance records."""
         inner = getattr(self.policy, "describe", None)
         return {"safety_filter": "control barrier (x' = u)", "alpha": self.alpha,
-                "margin": self.margin, "obstacles": [o.name for o in self.obstacles],
+                "margin": self.margin, "obstacles": list(self.names),
                 "policy": inner() if callable(inner) else type(self.policy).__name__}

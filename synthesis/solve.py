@@ -19,7 +19,9 @@ from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
 from estimation.dictionaries import Dictionary, make_dictionary
 from estimation.operators import GeneratorOperators
+from synthesis import cutting
 from synthesis.controller import DensityController
+from synthesis.cutting import DenseRowBlocks, certify, certify_ray, dense_ipm, violated_rows
 from synthesis.problem import NavigationProblem
 from synthesis.program import LinearProgram, NavigationProgram, build_program
 
@@ -144,15 +146,6 @@ def _solve_cutting(lp: LinearProgram, mats: dict[str, Any], solver: str, *,
                    accept_ipm: bool = True) -> Solution | str:
     """Predictor + constraint generation (:mod:`synthesis.cutting`); the reason if
     inconclusive."""
-    from synthesis.cutting import (
-        DenseRowBlocks,
-        certify,
-        certify_ray,
-        dense_ipm,
-        predicted_rows,
-        violated_rows,
-    )
-
     t0 = time.perf_counter()
     if mats["A_ub"] is None or mats["A_ub"].shape[0] == 0:
         return "no inequality rows"
@@ -191,7 +184,7 @@ def _solve_cutting(lp: LinearProgram, mats: dict[str, Any], solver: str, *,
         return f"predictor {pred.status} after {pred.iterations} iterations"
     n_free = mats["c"].shape[0] - (0 if A_eq is None else A_eq.shape[0])
     factor = 1.5
-    working = predicted_rows(rows, pred, n_free, factor=factor)
+    working = cutting.predicted_rows(rows, pred, n_free, factor=factor)
     compile_s = 0.0
     sub_opts = dict(solver_options or {})
     if solver == "highs":  # small working LPs: dual simplex (exact vertex, no crossover)
@@ -213,7 +206,7 @@ def _solve_cutting(lp: LinearProgram, mats: dict[str, Any], solver: str, *,
                 and working.size < rows.n_rows):
             # too few rows to bound the objective: take more of the predictor's ranking
             factor *= 2.0
-            working = np.union1d(working, predicted_rows(rows, pred, n_free, factor=factor))
+            working = np.union1d(working, cutting.predicted_rows(rows, pred, n_free, factor=factor))
             continue
         if sol.status not in OK_STATUSES or sol.z is None:
             return (f"working LP ({working.size} rows, round {rnd}) {sol.status}, predictor "
@@ -223,7 +216,7 @@ def _solve_cutting(lp: LinearProgram, mats: dict[str, Any], solver: str, *,
             # the solver left its own working rows violated (measured: Clarabel,
             # optimal_inaccurate, on a near-square working set): take more of the ranking
             factor *= 2.0
-            working = np.union1d(working, predicted_rows(rows, pred, n_free, factor=factor))
+            working = np.union1d(working, cutting.predicted_rows(rows, pred, n_free, factor=factor))
             continue
         if bad.size == 0:
             sol.compile_seconds, sol.solve_seconds = compile_s, time.perf_counter() - t0

@@ -69,13 +69,3 @@ def kind_of(d: Mapping[str, Any], vocabulary: Iterable[str], where: str) -> str:
     if kind not in vocabulary:
         raise DensnavError(f"{where}.kind: {kind!r} is not one of {vocabulary}")
     return str(kind)
-
-
-def as_rows(X: np.ndarray, n: int, where: str) -> np.ndarray:
-    """Samples as a float (N, n) array."""
-    X = np.asarray(X, dtype=float)
-    if X.ndim == 1 and X.shape[0] == n:
-        X = X[None, :]
-    if X.ndim != 2 or X.shape[1] != n:
-        raise DensnavError(f"{where}: expected samples of shape (N, {n}), got {X.shape}")
-    return X

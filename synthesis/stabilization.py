@@ -1,7 +1,8 @@
 """Quantitative stabilisation: make the recovered feedback converge, at a measured objective cost.
 
-The discounted program alone parks the mass at the objective's peak (0 % converge, DESIGN
-section 5): the supremum over stabilising feedbacks is the parking value and is not attained.
+The discounted program alone parks the mass at the objective's peak (0 % converge,
+``docs/stabilization.md``): the supremum over stabilising feedbacks is the parking value and is
+not attained.
 This module asks for convergence quantitatively. Mechanism (a), ``kind = "absorbing"``:
 
 * an **absorbing neighbourhood** ``N = {|x - x_e| < radius}`` of the equilibrium with a local
@@ -31,18 +32,26 @@ replaced by the one over Omega, plus the rows above. Mechanism (b), ``kind = "al
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from estimation.dictionaries import Dictionary, dictionary_from_dict, make_dictionary
+from estimation.dictionaries import Dictionary, make_dictionary
 from estimation.operators import GeneratorOperators
 from estimation.quadrature import Quadrature, gram_matrix
+from synthesis.absorbing import (
+    AbsorbingSet,
+    StabilizationResult,
+    StabilizedController,
+    check_velocity_model,
+    continuation_value,
+    model_divergence,
+    model_fields,
+)
+from synthesis.alternating import ALTERNATING_KEYS, synthesize_alternating
 from synthesis.concentration import fold_orthonormal
-from synthesis.concentration import program_options as _program_options
 from synthesis.problem import NavigationProblem
 from synthesis.program import NavigationProgram, build_program
 from synthesis.solve import OK_STATUSES, solve_program
@@ -52,229 +61,7 @@ DEFAULT_DICTIONARY = "ortho:rbf:grid=10,width=0.25"
 ABSORBING_KEYS = ("kind", "radius", "gain", "multiplier", "alpha", "budget", "circle_points",
                   "disk_nodes", "floor")
 
-__all__ = ["AbsorbingSet", "StabilizedController", "StabilizationResult", "stabilize",
-           "synthesize_absorbing", "save_policy", "load_policy", "KINDS"]
-
-
-# ----------------------------------------------------------------------------- geometry
-@dataclass
-class AbsorbingSet:
-    """The ball ``N = {|x - center| < radius}`` with the local stabiliser used inside it.
-
-    ``local(X) = clip(-gain (x - center), -u_max, u_max)`` needs one input per state with
-    identity input fields (the velocity robot; checked by :func:`synthesize_absorbing`).
-    """
-
-    center: np.ndarray
-    radius: float
-    gain: float
-    u_max: np.ndarray
-
-    def contains(self, X: np.ndarray) -> np.ndarray:
-        d = np.asarray(X) - self.center
-        return np.einsum("ij,ij->i", d, d) < self.radius**2
-
-    def local(self, X: np.ndarray) -> np.ndarray:
-        return np.clip(-self.gain * (np.asarray(X) - self.center), -self.u_max, self.u_max)
-
-    def quadrature(self, nodes: int) -> Quadrature:
-        """Polar Gauss rule on the disk (2-D)."""
-        s, w = np.polynomial.legendre.leggauss(nodes)
-        r = 0.5 * self.radius * (s + 1.0)
-        wr = 0.5 * self.radius * w * r
-        th = np.linspace(0.0, 2 * np.pi, 2 * nodes, endpoint=False)
-        R, TH = np.meshgrid(r, th, indexing="ij")
-        P = self.center + np.stack([R.ravel() * np.cos(TH.ravel()),
-                                    R.ravel() * np.sin(TH.ravel())], axis=1)
-        W = np.repeat(wr, th.size) * (2 * np.pi / th.size)
-        return Quadrature(P, W)
-
-    def circle(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Points on the boundary, arc-length weights and normals pointing into N."""
-        th = np.linspace(0.0, 2 * np.pi, count, endpoint=False) + np.pi / count
-        out = np.stack([np.cos(th), np.sin(th)], axis=1)
-        return (self.center + self.radius * out, np.full(count, 2 * np.pi * self.radius / count),
-                -out)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"center": self.center.tolist(), "radius": self.radius, "gain": self.gain,
-                "u_max": self.u_max.tolist()}
-
-
-def _fields(operators: GeneratorOperators, X: np.ndarray) -> np.ndarray:
-    fields = getattr(operators, "fields", None)
-    if not callable(fields):
-        raise DensnavError(
-            f"stabilization: operators {getattr(operators, 'name', type(operators).__name__)!r} "
-            "carry no vector fields; use an operator model in 'fields' mode")
-    return np.asarray(fields(X), dtype=float)
-
-
-def _divergence(operators: GeneratorOperators, X: np.ndarray, h: float = 1e-5) -> np.ndarray:
-    """div f_j at X, (N, m+1), by central differences of the fields."""
-    n = X.shape[1]
-    out = 0.0
-    for k in range(n):
-        e = np.zeros(n)
-        e[k] = h
-        hi, lo = _fields(operators, X + e), _fields(operators, X - e)
-        out = out + (hi[:, :, k] - lo[:, :, k]) / (2 * h)
-    return np.asarray(out)
-
-
-def _rk4(operators: GeneratorOperators, policy, X0: np.ndarray, dt: float, steps: int
-         ) -> np.ndarray:
-    """States (R, steps+1, n) of x' = f_0 + sum_j f_j u_j under ``policy(X) -> U``."""
-
-    def rhs(X: np.ndarray) -> np.ndarray:
-        F = _fields(operators, X)
-        U = policy(X)
-        return F[:, 0, :] + np.einsum("rjn,rj->rn", F[:, 1:, :], U)
-
-    out = np.empty((X0.shape[0], steps + 1, X0.shape[1]))
-    X = X0.copy()
-    out[:, 0] = X
-    for k in range(steps):
-        k1 = rhs(X)
-        k2 = rhs(X + 0.5 * dt * k1)
-        k3 = rhs(X + 0.5 * dt * k2)
-        k4 = rhs(X + dt * k3)
-        X = X + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        out[:, k + 1] = X
-    return out
-
-
-def continuation_value(problem: NavigationProblem, operators: GeneratorOperators,
-                       nset: AbsorbingSet, S: np.ndarray, rate: float, w0: float,
-                       horizon: float | None = None) -> np.ndarray:
-    """Discounted objective of the local closed loop entered at the rows of S.
-
-    ``V(s) = w0 int_0^inf e^{-rate t} b(x(t)) dt`` with x(0) = s under the local stabiliser
-    (RK4 until the state has settled, then the parked tail exactly).
-    """
-    t_settle = min(40.0 / nset.gain, horizon or np.inf)
-    dt = min(0.02, 0.1 / nset.gain)
-    steps = int(np.ceil(t_settle / dt))
-    X = _rk4(operators, nset.local, S, dt, steps)  # (L, T+1, n)
-    t = dt * np.arange(steps + 1)
-    b = np.sum([term.basis(X.reshape(-1, X.shape[2])) for term in problem.terms], axis=0)
-    vals = np.exp(-rate * t)[None, :] * b.reshape(X.shape[0], -1)
-    head = np.trapezoid(vals, t, axis=1)
-    tail = vals[:, -1] / rate
-    return w0 * (head + tail)
-
-
-# ----------------------------------------------------------------------------- controller
-class StabilizedController:
-    """``u = sat(rho_bar / max(rho, floor))`` outside N, the local stabiliser inside N.
-
-    Parameters
-    ----------
-    dictionary
-        The dictionary of rho and rho_bar.
-    rho, rho_bar
-        (D,) and (m, D) coefficients.
-    u_max
-        (m,) bound.
-    floor
-        Lower bound on rho in the division.
-    nset
-        The absorbing set (None: plain density feedback).
-    """
-
-    def __init__(self, dictionary: Dictionary, rho: np.ndarray, rho_bar: np.ndarray,
-                 u_max: np.ndarray, floor: float, nset: AbsorbingSet | None,
-                 objective_predicted: float = float("nan"),
-                 problem: dict[str, Any] | None = None,
-                 provenance: dict[str, Any] | None = None) -> None:
-        self.dictionary = dictionary
-        self.provenance = dict(provenance or {})  # synthesis settings (operators, solver, ...)
-        self.rho = np.asarray(rho, float)
-        self.rho_bar = np.asarray(rho_bar, float)
-        self.u_max = np.asarray(u_max, float)
-        self.floor = float(floor)
-        self.nset = nset
-        self.objective_predicted = float(objective_predicted)
-        self.problem = problem or {}
-
-    def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
-        X = np.atleast_2d(np.asarray(X, float))
-        P = self.dictionary.eval(X)
-        r = np.maximum(P @ self.rho, self.floor)
-        U = np.clip((P @ self.rho_bar.T) / r[:, None], -self.u_max, self.u_max)
-        if self.nset is not None:
-            inside = self.nset.contains(X)
-            if np.any(inside):
-                U[inside] = self.nset.local(X[inside])
-        return np.nan_to_num(U, nan=0.0)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Self-describing form (dictionary, coefficients, floor, bound, absorbing set)."""
-        return {"kind": "stabilized_density_feedback", "dictionary": self.dictionary.to_dict(),
-                "rho": self.rho.tolist(), "rho_bar": self.rho_bar.tolist(),
-                "u_max": self.u_max.tolist(), "floor": self.floor,
-                "absorbing": None if self.nset is None else self.nset.to_dict(),
-                "objective_predicted": self.objective_predicted, "problem": self.problem}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StabilizedController:
-        ns = d.get("absorbing")
-        nset = None if ns is None else AbsorbingSet(np.asarray(ns["center"]), ns["radius"],
-                                                    ns["gain"], np.asarray(ns["u_max"]))
-        return cls(dictionary_from_dict(d["dictionary"]), np.asarray(d["rho"]),
-                   np.asarray(d["rho_bar"]), np.asarray(d["u_max"]), d["floor"], nset,
-                   d.get("objective_predicted", float("nan")), d.get("problem"))
-
-
-POLICY_KIND = "stabilized_controller"
-
-
-def save_policy(policy: Any, path: str, overwrite: bool = True) -> Any:
-    """Write a stabilised policy (``to_dict()``) as an artifact of kind
-    ``"stabilized_controller"`` (header = the policy description)."""
-    from densnav_data.artifact import write_artifact
-
-    header = {"policy": policy.to_dict(),
-              "provenance": getattr(policy, "provenance", None) or provenance()}
-    return write_artifact(path, POLICY_KIND, header, {"marker": np.zeros(1)},
-                          overwrite=overwrite)
-
-
-def load_policy(path: str) -> Any:
-    """Read any densnav policy artifact: a stabilised one (this module, mechanism (a) or (b))
-    or synth's plain ``"controller"`` (:class:`synthesis.controller.DensityController`)."""
-    from densnav_data.artifact import read_artifact
-
-    try:
-        art = read_artifact(path, POLICY_KIND)
-    except DensnavError:
-        from synthesis.controller import DensityController
-
-        return DensityController.load(path)
-    d = art.header["policy"]
-    if d.get("kind") == "polynomial_feedback":
-        from synthesis.alternating import PolynomialFeedback
-
-        return PolynomialFeedback.from_dict(d)
-    policy = StabilizedController.from_dict(d)
-    policy.provenance = dict(art.header.get("provenance") or {})
-    return policy
-
-
-@dataclass
-class StabilizationResult:
-    """Outcome of a stabilised synthesis (same reporting fields as ``SynthesisResult``)."""
-
-    status: str
-    objective_predicted: float
-    controller: Any
-    n_variables: int
-    n_constraints: int
-    build_seconds: float
-    solve_seconds: float
-    coefficients: dict[str, np.ndarray]
-    settings: dict[str, Any] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
+__all__ = ["KINDS", "stabilize", "synthesize_absorbing"]
 
 
 # ----------------------------------------------------------------------------- mechanism (a)
@@ -286,16 +73,6 @@ def _single_rate(prog: NavigationProgram) -> tuple[str, float]:
             "terms sharing one exponential rate (got "
             f"{[t.weight.to_dict() for t in prog.problem.terms]})")
     return dens[0].name, float(dens[0].rate)
-
-
-def _check_local(operators: GeneratorOperators, problem: NavigationProblem) -> None:
-    F = _fields(operators, problem.box.sample(np.random.default_rng(0), 16))
-    n = problem.n_dims
-    if F.shape[1] - 1 != n or np.abs(F[:, 1:, :] - np.eye(n)[None]).max() > 0.05 \
-            or np.abs(F[:, 0, :]).max() > 0.05:
-        raise DensnavError(
-            "stabilization (absorbing): the local stabiliser u = -gain (x - x_e) needs the "
-            "velocity robot (x' ~ u); this model's fields differ by more than 5 %")
 
 
 def synthesize_absorbing(
@@ -348,9 +125,9 @@ def synthesize_absorbing(
     if radius <= 0 or gain <= 0:
         raise DensnavError(f"stabilization (absorbing): radius ({radius}) and gain ({gain}) "
                            "must be > 0")
-    _check_local(operators, problem)
+    check_velocity_model(operators, problem)
     prog = build_program(problem, operators, dictionary,
-                         **_program_options(certificate=False, **program_options))
+                         certificate=False, **program_options)
     rho_name, rate = _single_rate(prog)
     m = prog.n_inputs
     lp = prog.lp
@@ -366,7 +143,7 @@ def synthesize_absorbing(
     d = qO.integrate(PO * problem.initial.pdf(qO.points)[:, None])
     S, a, nu = nset.circle(circle_points)
     PS = dictionary.eval(S)
-    FS = _fields(operators, S)
+    FS = model_fields(operators, S)
     fn = np.einsum("ljn,ln->lj", FS, nu)  # (L, m+1)
     flux_rows = {rho_name: PS * fn[:, :1]}
     for j in range(m):
@@ -399,8 +176,8 @@ def synthesize_absorbing(
     if multiplier is not None:
         y = G - nset.center
         r2 = np.einsum("ij,ij->i", y, y)
-        PG, GG, FG = dictionary.eval(G), dictionary.grad(G), _fields(operators, G)
-        divF = _divergence(operators, G)
+        PG, GG, FG = dictionary.eval(G), dictionary.grad(G), model_fields(operators, G)
+        divF = model_divergence(operators, G)
         rows = {}
         for j in range(m + 1):
             key = rho_name if j == 0 else f"{rho_name}.bar{j - 1}"
@@ -475,8 +252,6 @@ def stabilize(problem: NavigationProblem, operators: GeneratorOperators,
             opts["multiplier"] = None
         return synthesize_absorbing(problem, operators, dictionary, **opts, **extra)
     if kind == "alternating":
-        from synthesis.alternating import ALTERNATING_KEYS, synthesize_alternating
-
         unknown = sorted(set(table) - set(ALTERNATING_KEYS))
         if unknown:
             raise DensnavError(f"{problem.source}: stabilization: unknown key(s) {unknown} for "

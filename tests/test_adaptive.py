@@ -8,16 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimation.adaptive import (
-    concentrated_dictionary,
-    multiresolution_rbf,
-    objective_peaks,
-    parse_mrrbf_spec,
-    refined_points,
-    refined_quadrature,
-)
+from estimation.adaptive import objective_peaks, refined_points, refined_quadrature
 from estimation.dictionaries import OrthonormalDictionary, dictionary_from_dict
 from estimation.quadrature import box_quadrature, gram_matrix
+from estimation.rbf import multiresolution_rbf, parse_mrrbf_spec
+from synthesis.concentration import concentrated_dictionary
 from synthesis.problem import NavigationProblem
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from densnav_data.benchmark_suite import SUITE_DIR
+from densnav.benchmark import SUITE_DIR
 from densnav_data.errors import DensnavError
+from densnav_data.geometry import Ball, Box
 from estimation.operators import double_integrator, single_integrator
 from synthesis.baselines import (
-    BoxObstacle,
     DensityFeedbackPolicy,
-    DiskObstacle,
     PotentialFieldPolicy,
     ProportionalPolicy,
     make_baseline,
@@ -44,7 +43,7 @@ def test_proportional_matches_closed_form_objective():
     """Obstacle-free single integrator (Example 2, narrow delta_0): the objective of the RK4
     closed loop equals a quadrature of the analytic saturated-then-exponential trajectory."""
     p = _suite("example2-narrow")
-    k, u_max = 5.0, float(p.u_max)
+    k, u_max = 5.0, float(p.u_max[0])
     pol = make_baseline("proportional", p, gain=k)
     assert isinstance(pol, ProportionalPolicy)
     c = targets_from_problem(p)[0]
@@ -79,7 +78,7 @@ def test_saturation_and_no_nan_everywhere():
         U = make_baseline(name, p)(X, 0.0)
         assert U.shape == X.shape
         assert np.isfinite(U).all()
-        assert np.max(np.abs(U)) <= float(p.u_max) + 1e-15
+        assert np.all(np.abs(U) <= p.u_max + 1e-15)
 
 
 def test_smooth_step_and_density_gradient_are_analytic():
@@ -90,7 +89,7 @@ def test_smooth_step_and_density_gradient_are_analytic():
     inner = (tau > 0.01) & (tau < 0.99)
     fd = (smooth_step(tau + h)[0] - smooth_step(tau - h)[0]) / (2 * h)
     np.testing.assert_allclose(dphi[inner], fd[inner], rtol=1e-5, atol=1e-8)
-    obstacles = [DiskObstacle((0.5, 0.0), 0.2), BoxObstacle((-0.6, -0.6), (-0.3, -0.2))]
+    obstacles = [Ball((0.5, 0.0), 0.2), Box((-0.6, -0.6), (-0.3, -0.2))]
     pol = DensityFeedbackPolicy([(0.5, -0.5)], 1.0, obstacles, alpha=1.5, margin=0.3)
     goal = pol.targets[0]
     rng = np.random.default_rng(0)
@@ -142,7 +141,7 @@ def test_potential_field_is_trapped_in_the_u():
 def test_density_feedback_avoids_the_hard_disk_and_converges():
     p = _suite("disk-hard")
     obs = obstacles_from_problem(p)
-    assert len(obs) == 1 and isinstance(obs[0], DiskObstacle)
+    assert len(obs) == 1 and isinstance(obs[0], Ball)
     X0 = p.initial.sample(np.random.default_rng(1), 300)
     goal = targets_from_problem(p)[0]
     fields = single_integrator(2).fields
@@ -197,8 +196,8 @@ def test_bad_settings_raise_one_line_errors():
         ProportionalPolicy([(0.0, 0.0)], 1.0, gain=-1.0)
     with pytest.raises(DensnavError, match="u_max"):
         PotentialFieldPolicy([(0.0, 0.0)], 0.0)
-    with pytest.raises(DensnavError, match="state dimension 3"):
-        ProportionalPolicy([(0.0, 0.0)], 1.0, n_state=3)
+    with pytest.raises(DensnavError, match="robot kind 'walking'"):
+        ProportionalPolicy([(0.0, 0.0)], 1.0, robot_kind="walking")
     with pytest.raises(DensnavError, match="unknown baseline"):
         make_baseline("nope", _suite("example2-wide"))
     with pytest.raises(DensnavError, match=r"\(N, 2\)"):

@@ -1,4 +1,4 @@
-"""The benchmark suite (densnav_data/benchmark_suite.py, `densnav bench`), reduced settings."""
+"""The benchmark suite (densnav/benchmark, `densnav bench`), reduced settings."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from densnav_data import benchmark_suite as bs
-from densnav_data.cli import main
+from densnav import benchmark as bs
+from densnav.cli import main
 from densnav_data.errors import DensnavError
 
 # reduced configuration: few rollouts, a shorter horizon (the tail beyond it is accounted for),

@@ -32,7 +32,7 @@ def test_zero_face_flux_makes_legendre13_prediction_hold() -> None:
     r = synthesize(p, single_integrator(), "legendre:13", boundary_flux="zero")
     X0 = p.initial.sample(np.random.default_rng(0), 500)
     mc = monte_carlo_objective(p, r.controller, X0, dt=0.05, horizon=500.0)
-    assert mc.finite and mc.max_abs_u <= p.u_max
+    assert mc.finite and mc.max_abs_u <= p.u_max.min()
     assert abs(r.objective_predicted - mc.mean) <= 0.03 * mc.mean + 2 * mc.stderr, (
         r.objective_predicted, mc.mean, mc.stderr)
     # and it is a better controller than the default face condition's (182 measured)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from densnav_data.cli import main
+from densnav.cli import main
 from densnav_data.dataset import TrajectoryDataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -178,7 +178,7 @@ def test_cli_ctrl_c_exit_status(tmp_path):
         [
             sys.executable,
             "-m",
-            "densnav_data.cli",
+            "densnav.cli",
             "collect",
             str(out),
             "--episodes",

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from est_synthetic import write_dataset, zoh_single_integrator
 
-from densnav_data.cli import main
+from densnav.cli import main
 from estimation.model import OperatorModel
 
 SHIPPED = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"

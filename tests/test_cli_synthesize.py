@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from densnav_data.cli import main
+from densnav.cli import main
 from synthesis import DensityController
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"

@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.commands.collect import initial_states
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from estimation.quadrature import box_quadrature
 from sim.collect import collect, prepare_batch
 from sim.excitation import Excitation, InitialStates, episode_rngs, gaussian_pdf
 from sim.robots import load_robot
@@ -173,16 +175,12 @@ def test_robot_without_ctrlrange_cannot_be_excited(tmp_path):
 
 def test_initial_states_from_a_problem_file(tmp_path):
     """``problem:PATH`` samples the problem's delta_0 (example2-wide: bump centred (0.5, 0.5))."""
-    from sim.excitation import parse_initial
-
     toml = REPO / "synthesis" / "problems" / "example2-wide.toml"
-    init = parse_initial(f"problem:{toml}", Box.cube(2))
+    init = initial_states(f"problem:{toml}", Box.cube(2))
     assert init.to_dict()["kind"] == "problem"
     X = np.array([init.sample(r) for r in episode_rngs(1, 1000)])
     assert np.all(Box.cube(2).contains(X))
     # exact mean and std of delta_0 restricted to the box, by Gauss-Legendre quadrature
-    from estimation.quadrature import box_quadrature
-
     q = box_quadrature(Box.cube(2), 40)
     w = q.weights * init.pdf(q.points)
     mean = (w[:, None] * q.points).sum(axis=0) / w.sum()
@@ -206,7 +204,7 @@ def test_shipped_dataset_regenerates():
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        from densnav_data.cli import main
+        from densnav.cli import main
 
         out = Path(tmp) / "regen.zarr"
         rc = main(

@@ -38,7 +38,7 @@ def test_saturated_and_finite_everywhere(wide):
     X = np.concatenate([p.box.grid(61), p.box.sample(np.random.default_rng(0), 2000) * 1.2])
     U = ctrl(X)
     assert U.shape == (X.shape[0], 2) and np.all(np.isfinite(U))
-    assert np.max(np.abs(U)) <= p.u_max
+    assert np.all(np.abs(U) <= p.u_max)
     rho, bar = ctrl.densities(X)
     inside = rho > 10 * ctrl.floor
     np.testing.assert_allclose(U[inside], np.clip(bar[inside] / rho[inside, None], -1, 1),
@@ -83,7 +83,7 @@ def test_example2_prediction_within_3_percent_of_monte_carlo(wide):
     p, r = wide
     X0 = p.initial.sample(np.random.default_rng(10), N_MC)
     mc = monte_carlo_objective(p, r.controller, X0, dt=DT, horizon=T)
-    assert mc.finite and mc.max_abs_u <= p.u_max
+    assert mc.finite and mc.max_abs_u <= p.u_max.min()
     assert mc.tail_bound < 0.01 * mc.mean
     tol = 0.03 * mc.mean + 2 * mc.stderr
     assert abs(r.objective_predicted - mc.mean) <= tol, (r.objective_predicted, mc.mean, mc.stderr)
@@ -103,7 +103,7 @@ def test_hard_obstacle_is_never_entered():
     X0 = p.initial.sample(np.random.default_rng(11), N_MC)
     mc = monte_carlo_objective(p, r.controller, X0, dt=DT, horizon=T)
     assert mc.entered["wall"] == 0.0
-    assert mc.finite and mc.max_abs_u <= p.u_max
+    assert mc.finite and mc.max_abs_u <= p.u_max.min()
     assert abs(r.objective_predicted - mc.mean) <= 0.03 * mc.mean + 2 * mc.stderr
 
 
@@ -117,7 +117,7 @@ def test_probabilistic_obstacle_occupation_within_gamma():
     occ, err = mc.occupation["wall"]
     assert occ <= gamma + 2 * err, (occ, err)
     assert mc.entered["wall"] > 0  # delta_0 overlaps the disk: the constraint is active
-    assert mc.finite and mc.max_abs_u <= p.u_max
+    assert mc.finite and mc.max_abs_u <= p.u_max.min()
 
 
 @pytest.mark.slow

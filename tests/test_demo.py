@@ -7,9 +7,9 @@ import tomllib
 
 import pytest
 
-from densnav_data.cli import main
-from densnav_data.evaluation import read_metrics
-from densnav_data.recording import read_recording
+from densnav.cli import main
+from densnav.metrics import read_metrics
+from densnav.recording import read_recording
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_evaluate_refuses_controller_of_another_problem(demo_run, tmp_path, caps
 
 
 def test_evaluate_missing_controller_file(tmp_path, capsys):
-    from densnav_data.pipeline import default_problem_path
+    from densnav.pipeline import default_problem_path
 
     code = main(["evaluate", "--problem", str(default_problem_path()), "--controller",
                  str(tmp_path / "none.npz"), "--out", str(tmp_path / "o")])

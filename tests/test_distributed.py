@@ -70,7 +70,7 @@ def test_dask_episode_split_and_errors(cluster, store):
 
 
 def test_cli_fit_with_scheduler(cluster, store, tmp_path, capsys):
-    from densnav_data.cli import main
+    from densnav.cli import main
 
     out = tmp_path / "m.npz"
     rc = main(["fit", str(store), "--dictionary", "legendre:4", "--out", str(out), "--json",

@@ -1,4 +1,4 @@
-"""Metrics of densnav_data.evaluation against closed forms (zero / constant policies)."""
+"""Metrics (densnav.metrics, densnav.evaluation) against closed forms (zero / constant policies)."""
 
 from __future__ import annotations
 
@@ -7,15 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from densnav.evaluation import check_controller_matches, evaluate
+from densnav.metrics import METRIC_KEYS, read_metrics, write_metrics
+from densnav.pipeline import default_problem_path
 from densnav_data.errors import DensnavError
-from densnav_data.evaluation import (
-    METRIC_KEYS,
-    check_controller_matches,
-    evaluate,
-    read_metrics,
-    write_metrics,
-)
-from densnav_data.pipeline import default_problem_path
 from synthesis.problem import NavigationProblem
 
 REQUIRED = ("objective_mc", "objective_mc_stderr", "objective_predicted", "converged_fraction",

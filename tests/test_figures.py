@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from densnav.evaluation import evaluate
+from densnav.figures import closed_loop_figure
+from densnav.pipeline import default_problem_path
 from densnav_data.errors import DensnavError
-from densnav_data.evaluation import evaluate
-from densnav_data.figures import closed_loop_figure
-from densnav_data.pipeline import default_problem_path
 from synthesis.problem import NavigationProblem
 
 

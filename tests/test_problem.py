@@ -169,6 +169,10 @@ def _bad(mutate, match):
         (lambda d: d.pop("u_max"), r"missing required key.*u_max"),
         (lambda d: d["synthesis"].update(dictonary="x"), r"synthesis: unknown key"),
         (lambda d: d.update(equilibrium=[3.0, 0.0]), r"equilibrium.*outside"),
+        (lambda d: d.update(robot="my.xml"), r"robot_kind: robot 'my.xml' is not built"),
+        (lambda d: d.update(robot_kind="force"), r"robot_kind 'force' contradicts"),
+        (lambda d: d.update(robot_kind="walking"), r"robot kind 'walking' is not one of"),
+        (lambda d: d.update(u_max=[1.0, 1.0, 1.0]), r"u_max has 3 entries, the robot has 2"),
     ],
 )
 def test_bad_input_names_the_field(mutate, match):
@@ -214,3 +218,23 @@ def test_other_initial_densities(tmp_path):
     np.save(tmp_path / "x0.npy", pts)
     with pytest.raises(DensnavError, match="outside the domain"):
         NavigationProblem.from_toml(f)
+
+
+def test_robot_kind_gives_the_inputs_and_u_max_is_one_array_of_them():
+    """The robot kind is the problem's own attribute (built-in robots imply theirs, a user MJCF
+    states it); u_max is normalised once to one bound per input."""
+    wide = NavigationProblem.from_toml(PROBLEMS / "example2-wide.toml")
+    assert wide.robot_kind.name == "velocity" and wide.n_inputs == wide.n_positions == 2
+    np.testing.assert_array_equal(wide.u_max, [1.0, 1.0])
+    assert wide.u_max_as_given == 1.0
+    force = NavigationProblem.from_toml(PROBLEMS / "suite" / "force-example2.toml")
+    assert force.robot_kind.name == "force" and force.n_dims == 4
+    assert force.n_inputs == force.n_positions == 2 and force.u_max.shape == (2,)
+    spec = wide.to_dict() | {"robot": "my_robot.xml", "robot_kind": "force",
+                             "domain": {"lo": [-1.0] * 4, "hi": [1.0] * 4}}
+    spec["initial"] = {"kind": "uniform"}
+    spec["equilibrium"] = [0.0] * 4
+    spec["objective"] = [{"basis": {"kind": "gaussian", "center": [0.5, -0.5, 0.0, 0.0],
+                                    "scale": 2.0}, "weight": {"kind": "exp", "rate": 0.01}}]
+    custom = NavigationProblem.from_dict(spec)
+    assert custom.robot_kind.name == "force" and custom.n_inputs == 2

@@ -11,16 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from densnav_data.errors import DensnavError
-from densnav_data.evaluation import evaluate, read_metrics
-from densnav_data.pipeline import default_problem_path
-from densnav_data.recording import (
+from densnav.evaluation import evaluate
+from densnav.metrics import read_metrics
+from densnav.pipeline import default_problem_path
+from densnav.recording import (
     DisplayFrame,
     decode_image,
     final_scalars,
     read_recording,
     write_recording,
 )
+from densnav_data.errors import DensnavError
 from synthesis.problem import NavigationProblem
 
 C = np.array([0.5, -0.5])

@@ -6,11 +6,11 @@ import shutil
 
 import pytest
 
-from densnav_data.cli import main
+from densnav.cli import main
+from densnav.evaluation import evaluate
+from densnav.pipeline import default_problem_path
+from densnav.replay import find_recording, summarize, viewer_command
 from densnav_data.errors import DensnavError
-from densnav_data.evaluation import evaluate
-from densnav_data.pipeline import default_problem_path
-from densnav_data.replay import find_recording, summarize, viewer_command
 from synthesis.problem import NavigationProblem
 
 

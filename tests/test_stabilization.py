@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from densnav_data.errors import DensnavError
+from synthesis.absorbing import StabilizedController
+from synthesis.policies import load_policy, save_policy
 from synthesis.problem import NavigationProblem
 from synthesis.rollout import integrate_rk4, monte_carlo_objective
-from synthesis.stabilization import StabilizedController, load_policy, save_policy, stabilize
+from synthesis.stabilization import stabilize
 
 ROOT = Path(__file__).resolve().parents[1]
 C = np.array([0.5, -0.5])

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from densnav_data import importers
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
+from sim.collect import collect, default_excitation
+from sim.excitation import InitialStates, parse_initial
+from sim.robots import load_robot
+from synthesis.problem import NavigationProblem
 
 EPILOG = """\
 examples:
@@ -142,8 +149,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _box(args: argparse.Namespace, robot):
-    from densnav_data.geometry import Box
-
     lo = _floats(args.box_lo, "--box-lo")
     hi = _floats(args.box_hi, "--box-hi")
     if lo is None and hi is None:
@@ -158,10 +163,19 @@ def _box(args: argparse.Namespace, robot):
     return Box(tuple(lo), tuple(hi))
 
 
-def _run_import(args: argparse.Namespace) -> int:
-    from densnav_data import importers
-    from densnav_data.dataset import TrajectoryDataset
+def initial_states(spec: str, box: Box) -> InitialStates:
+    """``--initial``: :func:`sim.excitation.parse_initial`'s specs, or ``problem:PATH.toml``
+    (the ``[initial]`` density delta_0 of a navigation problem file, sampled by rejection)."""
+    spec = spec.strip()
+    if not spec.startswith("problem:"):
+        return parse_initial(spec, box)
+    path = spec.split(":", 1)[1]
+    problem = NavigationProblem.from_toml(path)
+    problem.box.check_dim(box.n, f"--initial {spec}")
+    return InitialStates(box, problem.initial.pdf, name="problem", settings={"problem": str(path)})
 
+
+def _run_import(args: argparse.Namespace) -> int:
     if args.from_csv:
         if not args.state_columns or not args.control_columns:
             raise DensnavError("--from-csv needs --state-columns and --control-columns")
@@ -199,11 +213,6 @@ def run(args: argparse.Namespace) -> int:
     """Execute ``densnav collect``; returns the exit status (130 if interrupted)."""
     if args.from_csv or args.from_npz:
         return _run_import(args)
-    from densnav_data.dataset import TrajectoryDataset
-    from sim.collect import collect, default_excitation
-    from sim.excitation import parse_initial
-    from sim.robots import load_robot
-
     robot = load_robot(args.robot, state_kind=args.state_kind)
     box = _box(args, robot)
     excitation = default_excitation(robot, args.excitation, tau=args.ou_tau, std=args.ou_std)
@@ -214,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         n_steps=args.steps,
         control_dt=args.control_dt,
         excitation=excitation,
-        initial=parse_initial(args.initial, box),
+        initial=initial_states(args.initial, box),
         box=box,
         seed=args.seed,
         threads=args.threads,

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from densnav.metrics import format_metrics_table
 from densnav_data.errors import DensnavError
 
 APPLICATION_ID = "densnav"
@@ -121,22 +122,6 @@ def plane_lift(problem) -> Callable[[np.ndarray], np.ndarray]:
     return lift
 
 
-def _outline(region, frame: DisplayFrame, lift) -> np.ndarray:
-    kind = getattr(region, "kind", "")
-    if kind == "disk":
-        th = np.linspace(0.0, 2 * np.pi, 65)
-        c, r = np.asarray(region.center, float)[:2], float(region.radius)
-        pts = c + r * np.stack([np.cos(th), np.sin(th)], 1)
-    elif kind == "box":
-        lo, hi = np.asarray(region.lo, float)[:2], np.asarray(region.hi, float)[:2]
-        pts = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]],
-                        [lo[0], lo[1]]])
-    else:  # any region: the pixel centres inside it, as a polyline of points
-        X = frame.cell_centers()
-        pts = X[np.asarray(region.contains(lift(X)))]
-    return frame.to_display(pts)
-
-
 def _controller_rho(policy, X: np.ndarray) -> np.ndarray | None:
     """The controller's occupancy density rho at X, if it exposes one (``densities(X)[0]``)."""
     fn = getattr(policy, "densities", None)
@@ -187,7 +172,7 @@ def write_recording(
     trail_frames: int = 10,
     extra_properties: dict[str, Any] | None = None,
 ) -> Path:
-    """Write the rerun recording of an :class:`~densnav_data.evaluation.EvaluationResult`.
+    """Write the rerun recording of an :class:`~densnav.evaluation.EvaluationResult`.
 
     Parameters
     ----------
@@ -263,7 +248,8 @@ def write_recording(
     for region in problem.unsafe:
         name = rr.escape_entity_path_part(str(region.name))
         rec.log(f"domain/unsafe/{name}",
-                rr.LineStrips2D([_outline(region, frame, lift)], colors=[230, 40, 40], radii=0.6,
+                rr.LineStrips2D([frame.to_display(region.shape.outline())], colors=[230, 40, 40],
+                                radii=0.6,
                                 labels=[f"{region.name} (gamma {region.gamma:g})"]),
                 static=True)
     eq = np.asarray(problem.equilibrium, float)
@@ -311,7 +297,7 @@ def write_recording(
     Xa = np.stack([G1.ravel(), G2.ravel()], 1)
     Xa_full = lift(Xa)
     spacing = 0.8 * min(np.diff(ax1)[0], np.diff(ax2)[0]) if arrows > 1 else 0.1
-    u_max = float(np.max(np.asarray(problem.u_max, float)))
+    u_max = float(np.max(problem.u_max))
     origins = frame.to_display(Xa)
 
     colors = (np.array(_palette(show.shape[0])) * 255).astype(np.uint8)
@@ -344,8 +330,6 @@ def write_recording(
     rec.set_time(TIMELINE, duration=float(t[-1]))
     for key, value in final_scalars(result.metrics).items():
         rec.log(f"metrics/final/{key}", rr.Scalars(value))
-    from densnav_data.evaluation import format_metrics_table
-
     rec.log("summary", rr.TextDocument("```\n" + format_metrics_table(result.metrics) + "\n```",
                                        media_type="text/markdown"), static=True)
     rec.flush()

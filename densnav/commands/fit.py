@@ -11,11 +11,20 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from densnav_data.jsonable import jsonable
+from estimation import diagnostics as diag
+from estimation.dictionaries import make_dictionary
+from estimation.discrete import DiscreteEDMD
+from estimation.distributed import fit_dask
+from estimation.edmd import GeneratorEDMD, finite_differences, pick_difference
+from estimation.model import OperatorModel
 
 EPILOG = """\
 examples:
@@ -85,15 +94,6 @@ def _heldout(ds, held: np.ndarray, max_rows: int = 200_000) -> list[dict[str, np
 
 def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     """Run the fit described by ``args``; write the model; return the report."""
-    from pathlib import Path
-
-    from densnav_data.dataset import TrajectoryDataset
-    from estimation import diagnostics as diag
-    from estimation.dictionaries import make_dictionary
-    from estimation.discrete import DiscreteEDMD
-    from estimation.edmd import GeneratorEDMD, finite_differences, pick_difference
-    from estimation.model import OperatorModel
-
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise DensnavError(f"{out}: already exists; pass --overwrite to replace it")
@@ -132,8 +132,6 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
             difference="auto" if mode == "xdot" else mode, progress=progress,
         )
         if args.scheduler:
-            from estimation.distributed import fit_dask
-
             fit_dask(est, ds, episodes=train, scheduler=args.scheduler)
         else:
             est.fit_dataset(ds, episodes=train)
@@ -234,9 +232,7 @@ def _print_report(r: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     report = fit_report(args)
     if args.json:
-        from estimation.model import jsonable
-
-        sys.stdout.write(json.dumps(jsonable(report), sort_keys=True) + "\n")
+        sys.stdout.write(json.dumps(jsonable(report, "string"), sort_keys=True) + "\n")
     else:
         _print_report(report)
     return 0

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import shlex
 
+from densnav.replay import find_recording, launch, summarize, viewer_command
+
 EPILOG = """\
 examples:
   densnav replay runs/demo-20260101-120000            # native viewer
@@ -36,8 +38,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from densnav_data.replay import find_recording, launch, summarize, viewer_command
-
     if args.print_only:
         print(summarize(args.run))
         return 0

@@ -12,12 +12,17 @@ import os
 import time
 from pathlib import Path
 
+from densnav.benchmark import (
+    DEFAULT_METHODS,
+    RESTRICTED_BY_DEFAULT,
+    SuiteSettings,
+    run_suite,
+    write_suite,
+)
 from densnav_data.errors import DensnavError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from densnav_data.benchmark_suite import DEFAULT_METHODS, SuiteSettings
-
     d = SuiteSettings()
     p = subparsers.add_parser(
         "bench",
@@ -67,13 +72,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from densnav_data.benchmark_suite import (
-        RESTRICTED_BY_DEFAULT,
-        SuiteSettings,
-        run_suite,
-        write_suite,
-    )
-
     if args.rollouts < 2:
         raise DensnavError(f"--rollouts must be >= 2 (standard errors), got {args.rollouts}")
     if args.reference_rollouts is not None and args.reference_rollouts < 0:

@@ -25,8 +25,17 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from densnav.evaluation import evaluate
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
+from sim.collect import collect as collect_data
+from synthesis.concentration import synthesize_concentrated
+from synthesis.problem import NavigationProblem
+from synthesis.solve import synthesize
+from synthesis.stabilization import stabilize
 
 DEFAULT_PROBLEM = "example2-wide"
 DEFAULT_DATASET = "datasets/velocity-robot.zarr"
@@ -119,7 +128,7 @@ def run_pipeline(
     dictionary, solver
         Synthesis dictionary and solver (default: the problem's ``[synthesis]`` section). A
         problem whose ``[stabilization]`` kind is not ``none`` is synthesised with
-        ``synthesis.stabilization.stabilize`` (issue 6) instead of ``synthesize``.
+        ``synthesis.stabilization.stabilize`` instead of ``synthesize``.
     method
         ``"concentrated"`` (default): the program on a multi-resolution RBF dictionary refined on
         the objective's peaks (:func:`synthesis.concentration.synthesize_concentrated`; about 0.97
@@ -133,12 +142,6 @@ def run_pipeline(
     log
         Where stage messages go.
     """
-    from densnav_data.dataset import TrajectoryDataset
-    from densnav_data.evaluation import evaluate
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-    from synthesis import NavigationProblem, synthesize
-
     run_dir = Path(out)
     run_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -151,8 +154,6 @@ def run_pipeline(
     # 1. data
     t0 = time.perf_counter()
     if collect:
-        from sim.collect import collect as collect_data
-
         ds_path = run_dir / "dataset.zarr"
         log(f"[1/4] collecting {collect_episodes} episodes x {collect_steps} steps -> {ds_path}")
         collect_data(ds_path, prob.robot, n_episodes=collect_episodes, n_steps=collect_steps,
@@ -197,24 +198,15 @@ def run_pipeline(
         f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
     if method not in PIPELINE_METHODS:
         raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
-    if kind != "none":  # issue 6's mechanisms (absorbing set, alternating)
-        from synthesis.stabilization import save_policy, stabilize
-
+    if kind != "none":  # the stabilising mechanisms (absorbing set, alternating)
         syn = stabilize(prob, operators, syn_dict)
-        controller = syn.controller
-        save_policy(controller, str(run_dir / "controller.npz"))
     elif method == "concentrated":
-        from synthesis.concentration import synthesize_concentrated
-        from synthesis.stabilization import save_policy
-
         syn = synthesize_concentrated(prob, operators, solver=syn_solver)
         syn_dict = syn.controller.dictionary.spec
-        controller = syn.controller
-        save_policy(controller, str(run_dir / "controller.npz"))
     else:
         syn = synthesize(prob, operators, dictionary=syn_dict, solver=syn_solver)
-        controller = syn.controller
-        controller.save(run_dir / "controller.npz")
+    controller = syn.controller
+    controller.save(run_dir / "controller.npz")
     paths["controller"] = run_dir / "controller.npz"
     timings["synthesis"] = time.perf_counter() - t0
     log(f"      status {syn.status}, predicted objective {syn.objective_predicted:.6g} "

@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 
 from densnav_data.errors import DensnavError
+from estimation.model import load_operators
+from synthesis import NavigationProblem, synthesize
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,28 +45,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _load_operators(model: str, mode: str):
-    try:
-        from estimation.model import load_operators
-    except ImportError:
-        from estimation.operators import ANALYTIC_MODELS
-
-        if model not in ANALYTIC_MODELS:
-            raise DensnavError(f"--model {model!r}: operator-model files need estimation.model; "
-                               f"analytic models: {sorted(ANALYTIC_MODELS)}") from None
-        return ANALYTIC_MODELS[model]()
-    return load_operators(model, mode) if mode != "fields" else load_operators(model)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``densnav synthesize``."""
-    from synthesis import NavigationProblem, synthesize
-
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise DensnavError(f"--out {out}: already exists (pass --overwrite)")
     problem = NavigationProblem.from_toml(args.problem)
-    operators = _load_operators(args.model, args.mode)
+    operators = load_operators(args.model, args.mode)
     result = synthesize(problem, operators, dictionary=args.dictionary, solver=args.solver)
     result.controller.info["model"] = args.model
     result.controller.save(out, overwrite=args.overwrite)

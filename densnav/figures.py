@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from densnav.recording import plane_lift
 from densnav_data.errors import DensnavError
 
 
@@ -19,7 +20,7 @@ def closed_loop_figure(
     n_rollouts: int = 0,
     dpi: int = 120,
 ) -> Path:
-    """Write a Fig. 1-style PNG of an :class:`~densnav_data.evaluation.EvaluationResult`.
+    """Write a Fig. 1-style PNG of an :class:`~densnav.evaluation.EvaluationResult`.
 
     Parameters
     ----------
@@ -40,14 +41,12 @@ def closed_loop_figure(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patches import Polygon
 
     problem, policy = result.problem, result.policy
     box = problem.box
     if box.n < 2:
         raise DensnavError(f"figure: needs a domain of dimension >= 2, the problem has n = {box.n}")
-    from densnav_data.recording import plane_lift
-
     lift = plane_lift(problem)  # n > 2: the (x1, x2) plane, other coordinates at the equilibrium
     lo, hi = box.lo_array[:2], box.hi_array[:2]
     x1 = np.linspace(lo[0], hi[0], pixels)
@@ -69,13 +68,8 @@ def closed_loop_figure(
     ax.quiver(A1, A2, U[:, 0].reshape(A1.shape), U[:, 1].reshape(A1.shape), color="white",
               alpha=0.75, angles="xy", width=0.003, scale=scale)
     for region in problem.unsafe:
-        kind = getattr(region, "kind", "")
-        style = {"fill": False, "edgecolor": "red", "linewidth": 2.0}
-        if kind == "disk":
-            ax.add_patch(Circle(tuple(region.center[:2]), float(region.radius), **style))
-        elif kind == "box":
-            lo_r, hi_r = np.asarray(region.lo)[:2], np.asarray(region.hi)[:2]
-            ax.add_patch(Rectangle(tuple(lo_r), *(hi_r - lo_r), **style))
+        ax.add_patch(Polygon(region.shape.outline(), closed=True, fill=False, edgecolor="red",
+                             linewidth=2.0))
         ax.plot([], [], color="red", label=f"unsafe {region.name}")
     X = result.rollouts.X
     for k in range(min(n_rollouts, X.shape[0])):

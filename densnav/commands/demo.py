@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from densnav.pipeline import fresh_run_dir, run_pipeline
+
 EPILOG = """\
 examples:
   densnav demo                       # run folder under runs/
@@ -44,8 +46,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from densnav_data.pipeline import fresh_run_dir, run_pipeline
-
     out = args.out or fresh_run_dir()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     res = run_pipeline(

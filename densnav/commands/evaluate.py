@@ -12,8 +12,13 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
+from densnav.evaluation import check_controller_matches, evaluate
 from densnav_data.errors import DensnavError
+from synthesis.baselines import make_baseline
+from synthesis.policies import load_policy
+from synthesis.problem import NavigationProblem
 
 EPILOG = """\
 examples:
@@ -58,30 +63,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def load_policy(spec: str, problem):
-    """A policy artifact (controller or stabilised policy) or ``baseline:NAME`` as a policy."""
+def policy_from_spec(spec: str, problem: NavigationProblem) -> Any:
+    """``--controller``: ``baseline:NAME`` (:func:`synthesis.baselines.make_baseline`) or a
+    policy artifact of any registered kind (:func:`synthesis.policies.load_policy`)."""
     if spec.startswith("baseline:"):
-        from synthesis.baselines import make_baseline
-
         return make_baseline(spec.split(":", 1)[1], problem)
-    path = Path(spec)
-    if not path.is_file():
+    if not Path(spec).is_file():
         raise DensnavError(f"--controller {spec}: no such file (or use baseline:NAME)")
-    try:  # reads stabilised policies (issue 6) and plain controllers
-        from synthesis.stabilization import load_policy as load_any
-    except ImportError:
-        from synthesis.controller import DensityController
-
-        return DensityController.load(path)
-    return load_any(str(path))
+    return load_policy(spec)
 
 
 def run(args: argparse.Namespace) -> int:
-    from densnav_data.evaluation import check_controller_matches, evaluate
-    from synthesis import NavigationProblem
-
     problem = NavigationProblem.from_toml(args.problem)
-    policy = load_policy(args.controller, problem)
+    policy = policy_from_spec(args.controller, problem)
     check_controller_matches(problem, policy, where=f"--controller {args.controller}")
     n = args.rollouts or int(problem.evaluation.get("n_rollouts", 500))
     result = evaluate(

@@ -1,27 +1,28 @@
 """The ``densnav`` command line: ``collect | fit | synthesize | evaluate | replay | demo | bench``.
 
-Each subcommand lives in its own module under :mod:`densnav_data.commands` and exposes
+Each subcommand lives in its own module under :mod:`densnav.commands` and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` to a callable
-``run(args) -> int``. Errors of type :class:`DensnavError` are printed on one line, without a
-traceback, and give exit status 2; Ctrl-C gives 130.
+``run(args) -> int``; :data:`COMMANDS` lists them in the order of ``densnav --help``. Errors of
+type :class:`DensnavError` are printed on one line, without a traceback, and give exit status
+2; Ctrl-C gives 130.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import os
 import sys
 from collections.abc import Sequence
 
+from densnav import __version__
+from densnav.commands import bench, collect, demo, evaluate, fit, replay, synthesize
 from densnav_data.errors import DensnavError
 
-COMMANDS = ("collect", "fit", "synthesize", "evaluate", "replay", "demo", "bench")
+COMMANDS = (collect, fit, synthesize, evaluate, replay, demo, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand registered."""
-    from densnav_data import __version__
-
     parser = argparse.ArgumentParser(
         prog="densnav",
         description=(
@@ -32,9 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"densnav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
-        module = importlib.import_module(f"densnav_data.commands.{name}")
-        module.register(sub)
+    for command in COMMANDS:
+        command.register(sub)
     return parser
 
 
@@ -51,8 +51,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"densnav {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into `head` and the like: not an error of ours
-        import os
-
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0

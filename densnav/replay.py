@@ -14,6 +14,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from densnav.metrics import format_metrics_table, read_metrics
+from densnav.recording import read_recording
 from densnav_data.errors import DensnavError
 
 RECORDING_NAME = "recording.rrd"
@@ -82,9 +84,6 @@ def viewer_command(path: str | Path, *, web: bool = False, port: int = 9090,
 
 def summarize(run: str | Path) -> str:
     """What the recording of ``run`` holds (entities, timelines, properties) and its metrics."""
-    from densnav_data.evaluation import format_metrics_table, read_metrics
-    from densnav_data.recording import read_recording
-
     path = find_recording(run)
     text = read_recording(path).summary()
     metrics_file = path.parent / "metrics.json"
