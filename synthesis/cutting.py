@@ -44,7 +44,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.linalg.blas as blas
 
-from synthesis.program import LinearProgram
+from synthesis.lp import LinearProgram
 
 REG = 1e-10  # primal regularisation of the normal matrix (rows have unit norm)
 REFINE = 3  # refinement steps of each Newton direction against the dual equation ...

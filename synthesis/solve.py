@@ -22,8 +22,9 @@ from estimation.operators import GeneratorOperators
 from synthesis import cutting
 from synthesis.controller import DensityController
 from synthesis.cutting import DenseRowBlocks, certify, certify_ray, dense_ipm, violated_rows
+from synthesis.lp import LinearProgram
 from synthesis.problem import NavigationProblem
-from synthesis.program import LinearProgram, NavigationProgram, build_program
+from synthesis.program import NavigationProgram, build_program
 
 SOLVERS = ("highs", "clarabel", "osqp")
 DEFAULT_DICTIONARY = "legendre:8"

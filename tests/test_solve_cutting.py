@@ -103,7 +103,7 @@ def test_certificate_accepts_the_optimum_and_rejects_wrong_points(problem):
     """certify() is independent of the IPM: it passes the verified optimum, and fails a point
     moved off the feasible set, multipliers that are no longer dual feasible, and a feasible
     but suboptimal point (duality gap)."""
-    from synthesis.program import LinearProgram
+    from synthesis.lp import LinearProgram
 
     prog = _program(problem, "legendre:13")
     mats = prog.lp.matrices()
@@ -253,7 +253,7 @@ def test_dense_rows_match_the_sparse_matrices(problem):
 
 def test_dense_ipm_small_lp():
     """max x0 + x1 s.t. x0 + x1 + x2 = 1, -x <= 0, x0 <= 0.3: optimum 1 at x2 = 0."""
-    from synthesis.program import LinearProgram
+    from synthesis.lp import LinearProgram
 
     lp = LinearProgram()
     lp.add_variables("x", 3)
@@ -272,7 +272,7 @@ def test_dense_ipm_detects_an_unbounded_lp():
     the IPM returns a ray that certify_ray accepts on the full matrices, and certify_ray
     rejects a direction that breaks a row or does not improve the objective."""
     from synthesis.cutting import certify_ray
-    from synthesis.program import LinearProgram
+    from synthesis.lp import LinearProgram
 
     lp = LinearProgram()
     lp.add_variables("x", 3)
