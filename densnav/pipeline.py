@@ -34,8 +34,8 @@ from estimation.model import OperatorModel
 from sim.collect import collect as collect_data
 from synthesis.concentration import synthesize_concentrated
 from synthesis.problem import NavigationProblem
-from synthesis.solve import synthesize
 from synthesis.stabilization import stabilize
+from synthesis.synthesizer import synthesize
 
 DEFAULT_PROBLEM = "example2-wide"
 DEFAULT_DATASET = "datasets/velocity-robot.zarr"

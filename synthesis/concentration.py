@@ -1,7 +1,7 @@
 """The navigation program on a dictionary that concentrates at the objective's peaks.
 
 :func:`synthesize_concentrated` is synth's program (:func:`synthesis.program.build_program`
-and :func:`synthesis.solve.solve_program`) with two additions that narrow RBFs need:
+and :func:`synthesis.solve.solve`) with two additions that narrow RBFs need:
 
 * **collocation points** resolving the narrow functions (positivity and the control bound hold
   only where they are imposed; a uniform grid coarser than the finest width lets rho dip below
@@ -29,9 +29,11 @@ from estimation.operators import GeneratorOperators
 from estimation.rbf import RBFDictionary, multiresolution_rbf, patch_centers
 from synthesis.absorbing import AbsorbingSet, StabilizedController
 from synthesis.controller import DensityController
+from synthesis.lp import OK_STATUSES
 from synthesis.problem import NavigationProblem
 from synthesis.program import NavigationProgram, build_program
-from synthesis.solve import OK_STATUSES, SynthesisResult, solve_program
+from synthesis.solve import solve
+from synthesis.synthesizer import SynthesisResult
 
 __all__ = ["add_pointwise_rows", "concentrated_dictionary", "fold_orthonormal",
            "spread_initial_mass", "synthesize_concentrated"]
@@ -173,7 +175,7 @@ def synthesize_concentrated(
     Parameters
     ----------
     problem, operators, solver
-        As for :func:`synthesis.synthesize`.
+        As for :func:`synthesis.synthesizer`.
     dictionary
         Default :func:`concentrated_dictionary` with ``levels``, ``half``,
         ``coarse``.
@@ -225,7 +227,7 @@ def synthesize_concentrated(
     if program_hook is not None:
         program_hook(program)
     build = time.perf_counter() - t0
-    sol = solve_program(program, solver, drop=drop)
+    sol = solve(program.lp, solver=solver, drop=drop)
     if sol.status not in OK_STATUSES or sol.z is None:
         raise DensnavError(f"synthesis of {problem.name!r} with {dictionary.spec} / {solver}: "
                            f"status {sol.status}")

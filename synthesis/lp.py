@@ -19,7 +19,10 @@ import scipy.sparse as sp
 
 from densnav_data.errors import DensnavError
 
-__all__ = ["LinearProgram", "RowGroup"]
+__all__ = ["OK_STATUSES", "LinearProgram", "RowGroup", "Solution"]
+
+#: statuses whose point is a solution (the solver's own word for it)
+OK_STATUSES = ("optimal", "optimal_inaccurate")
 
 
 @dataclass
@@ -200,3 +203,29 @@ class LinearProgram:
             out[f"A_{kind}"] = sp.vstack(mats, format="csr") if mats else None
             out[f"b_{kind}"] = np.concatenate(rhs) if rhs else None
         return out
+
+
+@dataclass
+class Solution:
+    """The outcome of solving a :class:`LinearProgram` (:func:`synthesis.solve.solve`).
+
+    ``status`` is "optimal", "optimal_inaccurate", "infeasible", "unbounded",
+    "infeasible_or_unbounded", "user_limit" or "solver_error: <message>"; ``z`` the point
+    (None without one); ``method`` the path that answered ("dense-ipm (verified)",
+    "dense-ipm + crossover (verified)", "dense-ipm (verified ray)", "cutting", "full", "full
+    (<why the fast path did not answer>)"); ``certificate`` the residuals of a verified point.
+    """
+
+    status: str
+    z: np.ndarray | None
+    objective: float | None
+    compile_seconds: float
+    solve_seconds: float
+    solver: str
+    method: str = "full"
+    rounds: int = 1
+    working_rows: int | None = None
+    max_violation: float | None = None
+    predictor_iterations: int | None = None
+    predictor_status: str | None = None
+    certificate: str | None = None

@@ -52,9 +52,10 @@ from synthesis.absorbing import (
 )
 from synthesis.alternating import ALTERNATING_KEYS, synthesize_alternating
 from synthesis.concentration import fold_orthonormal
+from synthesis.lp import OK_STATUSES
 from synthesis.problem import NavigationProblem
 from synthesis.program import NavigationProgram, build_program
-from synthesis.solve import OK_STATUSES, solve_program
+from synthesis.solve import solve
 
 KINDS = ("none", "absorbing", "alternating")
 DEFAULT_DICTIONARY = "ortho:rbf:grid=10,width=0.25"
@@ -112,7 +113,7 @@ def synthesize_absorbing(
         Floor on rho in the recovered feedback, relative to max rho on the grid (small: the
         occupancy is sharply peaked, a floor of 1e-3 x max stalls trajectories in transit).
     solver
-        As for :func:`synthesis.solve.solve_program` (highs, clarabel).
+        As for :func:`synthesis.solve.solve` (highs, clarabel).
     program_options
         Passed to :func:`synthesis.program.build_program` (grid, quadrature_nodes, ...).
     """
@@ -198,7 +199,7 @@ def synthesize_absorbing(
                     hint=f"time budget {budget:g} too small to reach N")
     build = time.perf_counter() - t0
     drop = {f"weak form {rho_name}"}
-    sol = solve_program(prog, solver, drop=drop)
+    sol = solve(prog.lp, solver=solver, drop=drop)
     if sol.status not in OK_STATUSES or sol.z is None:
         raise DensnavError(f"stabilization (absorbing) of {problem.name!r} with "
                            f"{dictionary.spec} / {solver}: status {sol.status}; likely cause: the "

@@ -8,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import synthesis.synthesizer as synthesize_mod
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.dictionaries import make_dictionary
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import double_integrator, single_integrator
 from synthesis import NavigationProblem, synthesize
 from synthesis.program import build_program
@@ -153,12 +156,10 @@ def test_infeasible_programs_name_the_culprit():
 
 
 def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
-    import synthesis.solve as solve_mod
-
     def no_search(*args, **kwargs):
         raise AssertionError("diagnose=False must skip the culprit search")
 
-    monkeypatch.setattr(solve_mod, "_diagnose", no_search)
+    monkeypatch.setattr(synthesize_mod, "_diagnose", no_search)
     d = wide_dict()
     d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 1e-4,
                     "name": "wall"}]
@@ -180,9 +181,6 @@ def test_models_and_dictionaries_that_do_not_fit():
 
 
 def test_projected_model_only_fits_its_own_dictionary():
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-
     p = NavigationProblem.from_toml(WIDE)
     rng = np.random.default_rng(0)
     X = p.box.sample(rng, 4000)

@@ -1,8 +1,11 @@
-"""The constraint-generation fast path (synthesis.cutting) is exact for the full-grid LP."""
+"""The solve paths (synthesis.solve) are exact for the full-grid LP: the dense interior-point
+method with its certificate and crossover, and constraint generation (synthesis.cutting)."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,9 +15,13 @@ import synthesis.cutting as cutting
 from estimation.dictionaries import make_dictionary
 from estimation.operators import single_integrator
 from synthesis import NavigationProblem
-from synthesis.cutting import DenseRowBlocks, certify, dense_ipm
+from synthesis.certificate import certify, certify_ray
+from synthesis.crossover import crossover
+from synthesis.dense_ipm import IPMResult, dense_ipm
+from synthesis.dense_rows import DenseRowBlocks
+from synthesis.lp import LinearProgram
 from synthesis.program import build_program
-from synthesis.solve import solve_program
+from synthesis.solve import solve
 
 PROBLEM = Path(__file__).resolve().parents[1] / "synthesis" / "problems" / "example2-wide.toml"
 # HiGHS's primal/dual feasibility tolerance is 1e-7 on its scaled model; the objective of two
@@ -45,11 +52,10 @@ def _assert_full_feasible(program, z, feas_tol):
 @pytest.mark.parametrize("spec", ["legendre:8", "legendre:13"])
 def test_cutting_matches_full_grid_lp(problem, spec):
     prog = _program(problem, spec)
-    full = solve_program(prog, "highs", method="full")
-    cut = solve_program(prog, "highs", method="cutting")
+    full = solve(prog.lp, "full", solver="highs")
+    cut = solve(prog.lp, "cutting", solver="highs")
     assert full.status == cut.status == "optimal"
-    assert cut.method == "cutting"
-    assert cut.working_rows < prog.lp.matrices()["A_ub"].shape[0]
+    assert cut.working_rows < prog.lp.matrices()["A_ub"].shape[0]  # a working set answered
     assert cut.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
     _assert_full_feasible(prog, cut.z, 1e-7)
 
@@ -59,7 +65,7 @@ def test_cutting_loop_recovers_from_a_bad_working_set(problem, monkeypatch):
     the full-grid LP is reached (a loop that stopped early, or checked only the working rows,
     returns a larger objective or a point violating full-grid rows)."""
     prog = _program(problem, "legendre:8")
-    full = solve_program(prog, "highs", method="full")
+    full = solve(prog.lp, "full", solver="highs")
 
     def few_rows(rows, pred, n_free, *, ratio=1e-2, factor=1.5):
         keep = np.zeros(rows.n_rows, dtype=bool)
@@ -67,8 +73,7 @@ def test_cutting_loop_recovers_from_a_bad_working_set(problem, monkeypatch):
         return np.flatnonzero(keep)
 
     monkeypatch.setattr(cutting, "predicted_rows", few_rows)
-    cut = solve_program(prog, "highs", method="cutting")
-    assert cut.method == "cutting"
+    cut = solve(prog.lp, "cutting", solver="highs")
     assert cut.rounds > 1  # rows were generated
     assert cut.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
     _assert_full_feasible(prog, cut.z, 1e-7)
@@ -76,25 +81,27 @@ def test_cutting_loop_recovers_from_a_bad_working_set(problem, monkeypatch):
 
 def test_cutting_with_clarabel_split_bounds(problem):
     prog = _program(problem, "legendre:13", split_bounds=True)
-    full = solve_program(prog, "highs", method="full")
-    cut = solve_program(prog, "clarabel", method="cutting")
-    assert cut.method == "cutting"
+    full = solve(prog.lp, "full", solver="highs")
+    cut = solve(prog.lp, "cutting", solver="clarabel")
+    assert cut.working_rows < prog.lp.matrices()["A_ub"].shape[0]
     # Clarabel's interior point stops at a relative gap of 1e-8 with feasibility 1e-8
     assert cut.objective == pytest.approx(full.objective, rel=1e-5)
     _assert_full_feasible(prog, cut.z, 1e-7)
 
 
-def test_auto_reports_the_path(problem):
-    """Small programs take the full solve; on legendre:13 (5e5 nonzeros) the dense IPM
-    converges and its point is accepted on its certificate. Either way the status and the
-    answering path are reported, and the optimum is the full-grid LP's."""
-    small = solve_program(_program(problem, "legendre:8"), "highs")
-    assert small.status == "optimal" and small.method == "full"
+def test_auto_answers_with_the_full_grid_optimum(problem):
+    """On a small program and on legendre:13 (5e5 nonzeros, where the dense IPM's point is
+    accepted on its certificate) "auto" returns the full-grid LP's optimum; the verified point
+    carries its residuals."""
+    small_prog = _program(problem, "legendre:8")
+    small = solve(small_prog.lp, solver="highs")
+    assert small.status == "optimal"
+    assert small.objective == pytest.approx(
+        solve(small_prog.lp, "full", solver="highs").objective, rel=OBJ_RTOL)
     prog = _program(problem, "legendre:13")
-    big = solve_program(prog, "highs")
-    assert big.status == "optimal" and big.method == "dense-ipm (verified)"
-    assert big.certificate is not None and "primal" in big.certificate
-    full = solve_program(prog, "highs", method="full")
+    big = solve(prog.lp, solver="highs")
+    assert big.status == "optimal" and big.certificate is not None
+    full = solve(prog.lp, "full", solver="highs")
     assert big.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
     _assert_full_feasible(prog, big.z, 1e-8)
 
@@ -103,8 +110,6 @@ def test_certificate_accepts_the_optimum_and_rejects_wrong_points(problem):
     """certify() is independent of the IPM: it passes the verified optimum, and fails a point
     moved off the feasible set, multipliers that are no longer dual feasible, and a feasible
     but suboptimal point (duality gap)."""
-    from synthesis.lp import LinearProgram
-
     prog = _program(problem, "legendre:13")
     mats = prog.lp.matrices()
     rows = DenseRowBlocks.from_program(prog.lp)
@@ -153,10 +158,9 @@ def test_thin_feasible_set_is_solved_by_crossover(problem):
     # without the crossover the same run is not verifiable
     raw = dense_ipm(mats["c"], mats["A_eq"].toarray(), mats["b_eq"], rows, crossover=False)
     assert raw.status != "optimal" or not certify(mats, raw.x, raw.lam_ub, raw.y_eq).ok
-    auto = solve_program(prog, "highs")
-    full = solve_program(prog, "highs", method="full")
-    assert auto.status == full.status == "optimal"
-    assert auto.method == "dense-ipm + crossover (verified)"
+    auto = solve(prog.lp, solver="highs")
+    full = solve(prog.lp, "full", solver="highs")
+    assert auto.status == full.status == "optimal" and auto.certificate is not None
     assert auto.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
     _assert_full_feasible(prog, auto.z, 1e-8)
 
@@ -199,11 +203,10 @@ def test_clarabel_split_form_takes_the_fast_path(problem):
     with a verified certificate (it used to stall there and fall back to a 7 s full solve),
     at the optimum of the full HiGHS solve, with every row of the split LP satisfied."""
     prog = _program(problem, "ortho:rbf:grid=10,width=0.25", split_bounds=True)
-    auto = solve_program(prog, "clarabel")
-    assert auto.status == "optimal" and auto.method.startswith("dense-ipm")
-    assert auto.method.endswith("(verified)")
+    auto = solve(prog.lp, solver="clarabel")
+    assert auto.status == "optimal" and auto.certificate is not None
     plain = _program(problem, "ortho:rbf:grid=10,width=0.25")
-    full = solve_program(plain, "highs", method="full")
+    full = solve(plain.lp, "full", solver="highs")
     assert auto.objective == pytest.approx(full.objective, rel=OBJ_RTOL)
     assert auto.z.shape == (prog.lp.n_variables,)
     _assert_full_feasible(prog, auto.z, 1e-8)
@@ -221,7 +224,7 @@ def test_crossover_reaches_a_degenerate_vertex():
     B, br = _unit_rows(np.array([[1.0, 0], [0, 1], [1, 1], [-1, 0], [0, -1]]),
                        np.array([1.0, 1, 2, 0, 0]))
     qr = -np.array([1.0, 1.0])  # minimise -(x + y)
-    status, w, lam, pivots = cutting._crossover(B, br, qr, np.array([0.2, 0.3]), act_tol=0.0)
+    status, w, lam, pivots = crossover(B, br, qr, np.array([0.2, 0.3]), act_tol=0.0)
     assert status == "optimal" and pivots >= 2
     np.testing.assert_allclose(w, [1.0, 1.0], atol=1e-12)
     assert lam.min() >= -1e-12
@@ -232,7 +235,7 @@ def test_crossover_reaches_a_degenerate_vertex():
 def test_crossover_reports_an_unbounded_direction():
     """max x s.t. y <= 1, -y <= 1: x grows without bound along the face."""
     B, br = _unit_rows(np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([1.0, 1.0]))
-    status, _, lam, _ = cutting._crossover(B, br, np.array([-1.0, 0.0]), np.zeros(2),
+    status, _, lam, _ = crossover(B, br, np.array([-1.0, 0.0]), np.zeros(2),
                                            act_tol=0.0)
     assert status == "unbounded" and lam is None
 
@@ -253,8 +256,6 @@ def test_dense_rows_match_the_sparse_matrices(problem):
 
 def test_dense_ipm_small_lp():
     """max x0 + x1 s.t. x0 + x1 + x2 = 1, -x <= 0, x0 <= 0.3: optimum 1 at x2 = 0."""
-    from synthesis.lp import LinearProgram
-
     lp = LinearProgram()
     lp.add_variables("x", 3)
     lp.add_rows("ub", "positivity", {"x": -np.eye(3)}, np.zeros(3))
@@ -271,8 +272,6 @@ def test_dense_ipm_detects_an_unbounded_lp():
     """max x0 + x1 s.t. x0 + x1 - x2 = 0, x >= 0, x0 - x1 <= 1: unbounded along (1, 1, 2);
     the IPM returns a ray that certify_ray accepts on the full matrices, and certify_ray
     rejects a direction that breaks a row or does not improve the objective."""
-    from synthesis.cutting import certify_ray
-    from synthesis.lp import LinearProgram
 
     lp = LinearProgram()
     lp.add_variables("x", 3)
@@ -295,16 +294,11 @@ def test_predicted_rows_rank_rows_with_zero_slack_first() -> None:
     """A row the predictor left exactly tight (slack 0) is active: it must rank first, not
     poison the ranking with 0/0 (measured: NaN scores sent the concentrated disk-hard program
     through 8 rounds and 3,444 working rows, 40 s against 1.4 s ranked correctly)."""
-    import warnings
-    from types import SimpleNamespace
-
-    from synthesis.cutting import IPMResult, predicted_rows
-
     lam = np.array([0.0, 1.0, 1e-9, 2.0, 0.0, 0.5])
     slack = np.array([0.0, 0.0, 1.0, 1e-6, 1.0, 1e-3])
     pred = IPMResult("optimal", np.zeros(2), slack, lam, 10)
     rows = SimpleNamespace(n_rows=6, rows=[slice(0, 6)] * 0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        keep = predicted_rows(rows, pred, n_free=2, ratio=1e-2, factor=1.0)
+        keep = cutting.predicted_rows(rows, pred, n_free=2, ratio=1e-2, factor=1.0)
     assert set(keep) == {0, 1, 3, 5}  # zero slack (also with lam = 0), then lam / s >= 1e-2

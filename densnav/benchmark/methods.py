@@ -35,8 +35,8 @@ from synthesis.baselines import make_baseline
 from synthesis.concentration import synthesize_concentrated
 from synthesis.reference import reference_objective
 from synthesis.safety import BarrierFilter
-from synthesis.solve import synthesize
 from synthesis.stabilization import DEFAULT_DICTIONARY, stabilize, synthesize_absorbing
+from synthesis.synthesizer import synthesize
 
 
 def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,

@@ -37,8 +37,8 @@ from synthesis.concentration import synthesize_concentrated  # noqa: E402
 from synthesis.problem import NavigationProblem  # noqa: E402
 from synthesis.reference import reference_objective  # noqa: E402
 from synthesis.rollout import monte_carlo_objective  # noqa: E402
-from synthesis.solve import synthesize  # noqa: E402
 from synthesis.stabilization import stabilize  # noqa: E402
+from synthesis.synthesizer import synthesize  # noqa: E402
 
 
 def _problem(name: str, stab: dict | None = None) -> NavigationProblem:

@@ -3,10 +3,10 @@
 Run: ``python tests/benchmarks/bench_synthesize.py [--quick] [--solvers highs,clarabel] [-k 2]``.
 BLAS threads are pinned to 1 before numpy is imported (printed). Per case and solver, in one
 process, best of k: ``full s`` = the one-shot solve with every grid row
-(``solve_program(method="full")``), ``default s`` = the default path
-(``method="auto"``: the dense interior-point method of :mod:`synthesis.cutting`, accepted
-when its certificate on the full LP holds, else constraint generation on its predicted rows,
-else the full solve), ``ratio`` = default / full, ``path`` = which one
+(``solve(lp, "full")``), ``default s`` = the default path (``method="auto"``: the dense
+interior-point method of :mod:`synthesis.dense_ipm`, accepted when its certificate on the full
+LP holds, else constraint generation on its predicted rows, else the full solve), ``ratio`` =
+default / full, ``path`` = which one
 answered (``dense-ipm (verified)`` with its iterations and certificate, ``cutting`` with its
 rounds and working rows, or ``full`` with the reason the fast paths were inconclusive),
 ``dJ`` = relative difference of the two objectives (both are optimal for the same full-grid
@@ -31,7 +31,7 @@ from estimation.dictionaries import make_dictionary  # noqa: E402
 from estimation.operators import single_integrator  # noqa: E402
 from synthesis import NavigationProblem  # noqa: E402
 from synthesis.program import build_program  # noqa: E402
-from synthesis.solve import solve_program  # noqa: E402
+from synthesis.solve import solve  # noqa: E402
 
 PROBLEM = Path(__file__).resolve().parents[2] / "synthesis" / "problems" / "example2-wide.toml"
 CASES = [("legendre:8", 45), ("legendre:13", 105), ("ortho:rbf:grid=10,width=0.25", 101),
@@ -78,9 +78,9 @@ def main() -> None:
             limit = ({"highs_options": {"solver": "ipm", "time_limit": args.time_limit}}
                      if solver == "highs" else {"time_limit": args.time_limit})
             t_full, full = _best(args.full_k or args.k, lambda p=prog, s=solver, o=limit:
-                                 solve_program(p, s, solver_options=o, method="full"))
-            t_def, sol = _best(args.k, lambda p=prog, s=solver, o=limit: solve_program(
-                p, s, solver_options=o))
+                                 solve(p.lp, "full", solver=s, solver_options=o))
+            t_def, sol = _best(args.k, lambda p=prog, s=solver, o=limit: solve(
+                p.lp, solver=s, solver_options=o))
             J = f"{sol.objective:9.2f}" if sol.objective is not None else f"{'-':>9s}"
             dJ = (f"{abs(sol.objective - full.objective) / abs(full.objective):8.1e}"
                   if sol.objective is not None and full.objective else f"{'-':>8s}")
