@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,12 @@ from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
 from sim.batched import simulate_closed_loop
 from sim.robots import load_robot
-from synthesis.reference import reference_objective
+from synthesis.problem import NavigationProblem
+from synthesis.reference import needs_transcription, reference_objective
+
+#: initial states the reference is computed on, at most, when the problem needs the
+#: transcription (seconds per state; the closed form takes all ``reference_rollouts``)
+REFERENCE_TRANSCRIBED = 10
 
 
 @dataclass
@@ -173,26 +177,25 @@ def _short(v: Any) -> str:
 
 
 # ----------------------------------------------------------------------------- evaluate
-def _reference_values(problem, X0: np.ndarray, n_ref: int, budget_seconds: float):
-    """Reference values on the first rollouts' initial states, within a time budget.
+def reference_count(problem: NavigationProblem, requested: int, transcribed: int) -> int:
+    """How many initial states the reference is computed on: ``requested``, but at most
+    ``transcribed`` when the problem needs the numerical transcription (seconds per state;
+    :func:`synthesis.reference.needs_transcription`). A count, never a time budget."""
+    return min(int(requested), int(transcribed)) if needs_transcription(problem) else int(
+        requested)
 
-    The closed form (single integrator, radial objective) is instant; the transcription
-    (obstacles) costs seconds per initial state, so after timing the first two the count is cut
-    to what fits in ``budget_seconds``. Returns (values, indices) or (None, None) when the
-    reference fails."""
+
+def _reference_values(problem: NavigationProblem, X0: np.ndarray, n_ref: int
+                      ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Reference values on the first ``n_ref`` initial states, and their indices; (None,
+    None) when there are none or the reference fails."""
     n_ref = min(int(n_ref), X0.shape[0])
     if n_ref <= 0:
         return None, None
     try:
-        t0 = time.perf_counter()
-        first = np.asarray(reference_objective(problem, X0[:2], horizon=None), dtype=float)
-        per = (time.perf_counter() - t0) / 2
-        n_ref = max(2, min(n_ref, int(budget_seconds / max(per, 1e-6))))
-        rest = (np.asarray(reference_objective(problem, X0[2:n_ref], horizon=None), dtype=float)
-                if n_ref > 2 else np.zeros(0))
+        vals = np.asarray(reference_objective(problem, X0[:n_ref], horizon=None), dtype=float)
     except DensnavError:
         return None, None
-    vals = np.concatenate([first, rest])[:n_ref]
     if not np.all(np.isfinite(vals)):
         return None, None
     return vals, np.arange(vals.shape[0])
@@ -210,7 +213,7 @@ def evaluate(
     objective_predicted: float | None = None,
     convergence_radius: float | None = None,
     reference_rollouts: int = 200,
-    reference_seconds: float = 20.0,
+    reference_transcribed: int = REFERENCE_TRANSCRIBED,
     substeps: int | None = None,
     timestep: float | None = None,
     progress: bool = True,
@@ -239,10 +242,11 @@ def evaluate(
         Overrides ``policy.objective_predicted``.
     convergence_radius
         Ball around the equilibrium counted as converged (default 5% of the largest width).
-    reference_rollouts, reference_seconds
+    reference_rollouts, reference_transcribed
         The open-loop reference is computed on the first ``reference_rollouts`` initial states
-        (0: skip), fewer if they do not fit in ``reference_seconds`` (obstacles need a numerical
-        transcription, seconds per state); ``reference_rollouts`` in the metrics says how many.
+        (0: skip), on at most ``reference_transcribed`` of them when the problem needs the
+        numerical transcription (obstacles, other dynamics: seconds per state);
+        ``reference_rollouts`` in the metrics says how many.
     substeps, timestep
         Physics resolution (see :func:`sim.batched.simulate_closed_loop`; default ``auto``).
     progress
@@ -292,8 +296,8 @@ def evaluate(
         center_traj = sim.X[-1].copy()
         sim.X = sim.X[:-1]
         sim.U = sim.U[:-1]
-    ref, ref_idx = _reference_values(problem, X0, int(reference_rollouts),
-                                      float(reference_seconds))
+    ref, ref_idx = _reference_values(
+        problem, X0, reference_count(problem, reference_rollouts, reference_transcribed))
     metrics, series = compute_metrics(
         problem, sim, objective_predicted=objective_predicted,
         convergence_radius=convergence_radius, reference=ref, reference_index=ref_idx, seed=seed,

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from densnav.evaluation import check_controller_matches, evaluate
+from densnav.evaluation import check_controller_matches, evaluate, reference_count
 from densnav.metrics import METRIC_KEYS, read_metrics, write_metrics
 from densnav.pipeline import default_problem_path
 from densnav_data.errors import DensnavError
@@ -152,3 +153,16 @@ def test_bad_settings():
         evaluate(p, zero_policy, n_rollouts=1, horizon=1.0, progress=False)
     with pytest.raises(DensnavError, match="dimension"):
         evaluate(p, zero_policy, robot="force", n_rollouts=4, horizon=1.0, progress=False)
+
+
+def test_reference_count_is_a_count_of_the_problem_not_of_the_clock():
+    """The reference is computed on the requested number of initial states where the closed
+    form applies, and on at most `transcribed` of them where the transcription is needed (hard
+    obstacles, other dynamics): the same count on any machine and under any load."""
+    wide = NavigationProblem.from_toml(default_problem_path())
+    suite = Path(default_problem_path()).parent / "suite"
+    hard = NavigationProblem.from_toml(suite / "disk-hard.toml")
+    force = NavigationProblem.from_toml(suite / "force-example2.toml")
+    assert reference_count(wide, 200, 10) == 200
+    assert reference_count(hard, 200, 10) == reference_count(force, 200, 10) == 10
+    assert reference_count(hard, 5, 10) == 5

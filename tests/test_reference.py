@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 
 from densnav_data.errors import DensnavError
+from estimation.operators import double_integrator, single_integrator
+from synthesis.baselines import make_baseline
 from synthesis.problem import NavigationProblem
-from synthesis.reference import closed_form_single_integrator, reference_objective
+from synthesis.reference import (
+    closed_form_single_integrator,
+    reference_objective,
+    relaxation_bounds,
+)
+from synthesis.reference.transcription import interval_cap as _interval_cap
+from synthesis.reference.transcription import time_grid as _time_grid
+from synthesis.rollout import integrate_rk4, monte_carlo_objective
+from synthesis.synthesizer import synthesize
 
 
 def _example2(unsafe: list | None = None, rate: float = 0.01) -> NavigationProblem:
@@ -110,10 +120,6 @@ def test_bad_input() -> None:
 def test_relaxation_bounds_bracket_the_single_feedback_optimum() -> None:
     """Two terms with different rates: each has its own density and rho_bar in the program
     (the paper's relaxation), so its optimum bounds the recovered feedback's objective above."""
-    from estimation.operators import single_integrator
-    from synthesis.reference import relaxation_bounds
-    from synthesis.rollout import monte_carlo_objective
-    from synthesis.solve import synthesize
 
     d = _example2().to_dict()
     d["objective"] = [
@@ -140,7 +146,6 @@ def _rk4_objective(problem: NavigationProblem, fields, policy, X0: np.ndarray, T
                    dt: float = 0.01) -> np.ndarray:
     """Per-state objective of a feedback by RK4 (trapezoid in time), independent of the
     transcription."""
-    from synthesis.rollout import integrate_rk4
 
     n_steps = int(round(T / dt))
     X = integrate_rk4(fields, policy, X0, dt, n_steps)
@@ -165,8 +170,6 @@ def test_reference_is_not_below_the_proportional_feedback(name: str, horizon: fl
     force robot the zero start left it at the initial state (15.5 vs 98.6). The tolerance is
     the tail beyond the RK4 horizon (< 1e-6 relative), RK4's error and the zero-order hold of
     0.05 s the reference runs feedbacks with (measured: the reference is above, by 0.1-0.2 %)."""
-    from estimation.operators import double_integrator, single_integrator
-    from synthesis.baselines import make_baseline
 
     p = NavigationProblem.from_toml(SUITE / f"{name}.toml")
     X0 = p.initial.sample(np.random.default_rng(0), 3)
@@ -177,8 +180,6 @@ def test_reference_is_not_below_the_proportional_feedback(name: str, horizon: fl
 
 
 def test_interval_cap_resolves_the_fastest_weight() -> None:
-    from synthesis.reference import _interval_cap, _time_grid
-
     p = NavigationProblem.from_toml(SUITE / "two-targets.toml")
     cap = _interval_cap(p.terms)
     assert cap == pytest.approx(2 * np.pi / (0.2 * 24), rel=1e-12)

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from densnav.evaluation import check_controller_matches, evaluate
+from densnav.evaluation import REFERENCE_TRANSCRIBED, check_controller_matches, evaluate
 from densnav_data.errors import DensnavError
 from synthesis.baselines import make_baseline
 from synthesis.policies import load_policy
@@ -54,8 +54,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="convergence radius around the equilibrium (default 5%% of the domain)")
     p.add_argument("--reference-rollouts", type=int, default=200,
                    help="initial states for the open-loop reference bound (0: skip)")
-    p.add_argument("--reference-seconds", type=float, default=20.0,
-                   help="time budget of the reference (obstacles: seconds per state; default 20)")
+    p.add_argument("--reference-transcribed", type=int, default=REFERENCE_TRANSCRIBED,
+                   help="at most this many of them when the reference needs the numerical "
+                        "transcription (obstacles, other dynamics: seconds per state; default "
+                        f"{REFERENCE_TRANSCRIBED})")
     p.add_argument("--no-recording", action="store_true", help="skip recording.rrd")
     p.add_argument("--no-figure", action="store_true", help="skip figure.png")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -82,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         problem, policy, robot=args.robot, n_rollouts=n, horizon=args.horizon,
         control_dt=args.control_dt, seed=args.seed, substeps=args.substeps,
         convergence_radius=args.radius, reference_rollouts=args.reference_rollouts,
-        reference_seconds=args.reference_seconds,
+        reference_transcribed=args.reference_transcribed,
         progress=not (args.quiet or args.json),
     )
     result.provenance["settings"].update({"problem_file": str(args.problem),
