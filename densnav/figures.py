@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from densnav.recording import plane_lift
+from densnav.display import plane_lift
 from densnav_data.errors import DensnavError
 
 

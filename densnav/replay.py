@@ -15,7 +15,7 @@ import warnings
 from pathlib import Path
 
 from densnav.metrics import format_metrics_table, read_metrics
-from densnav.recording import read_recording
+from densnav.recording_reader import read_recording
 from densnav_data.errors import DensnavError
 
 RECORDING_NAME = "recording.rrd"

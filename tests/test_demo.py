@@ -9,7 +9,8 @@ import pytest
 
 from densnav.cli import main
 from densnav.metrics import read_metrics
-from densnav.recording import read_recording
+from densnav.pipeline import default_problem_path
+from densnav.recording_reader import read_recording
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +77,6 @@ def test_evaluate_refuses_controller_of_another_problem(demo_run, tmp_path, caps
 
 
 def test_evaluate_missing_controller_file(tmp_path, capsys):
-    from densnav.pipeline import default_problem_path
-
     code = main(["evaluate", "--problem", str(default_problem_path()), "--controller",
                  str(tmp_path / "none.npz"), "--out", str(tmp_path / "o")])
     assert code == 2

@@ -11,17 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.display import DisplayFrame
 from densnav.evaluation import evaluate
 from densnav.metrics import read_metrics
 from densnav.pipeline import default_problem_path
-from densnav.recording import (
-    DisplayFrame,
-    decode_image,
-    final_scalars,
-    read_recording,
-    write_recording,
-)
+from densnav.recording import final_scalars, write_recording
+from densnav.recording_reader import decode_image, read_recording
 from densnav_data.errors import DensnavError
+from synthesis.baselines import make_baseline
 from synthesis.problem import NavigationProblem
 
 C = np.array([0.5, -0.5])
@@ -151,8 +148,6 @@ def test_one_dimensional_problem_is_refused(run, tmp_path):
 
 
 def test_force_robot_recording_in_the_position_plane(tmp_path):
-    from synthesis.baselines import make_baseline
-
     path = Path(default_problem_path()).parent / "suite" / "force-example2.toml"
     problem = NavigationProblem.from_toml(path)
     assert problem.box.n == 4
