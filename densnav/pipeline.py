@@ -87,6 +87,68 @@ class PipelineResult:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+def _dataset(run_dir: Path, prob: NavigationProblem, dataset: str | Path | None,
+             collect: bool, episodes: int, steps: int, seed: int, progress: bool,
+             log: Callable[[str], None]) -> Path:
+    """The trajectory dataset: a fresh MuJoCo collection into the run folder, or a given one
+    (default the shipped ``datasets/velocity-robot.zarr``)."""
+    if collect:
+        ds_path = run_dir / "dataset.zarr"
+        log(f"[1/4] collecting {episodes} episodes x {steps} steps -> {ds_path}")
+        collect_data(ds_path, prob.robot, n_episodes=episodes, n_steps=steps, box=prob.box,
+                     seed=seed, overwrite=True, progress=progress)
+        return ds_path
+    ds_path = Path(dataset) if dataset is not None else default_dataset_path()
+    if not ds_path.exists():
+        raise DensnavError(f"{ds_path}: dataset not found (pass --collect to collect one)")
+    log(f"[1/4] dataset {ds_path}")
+    return ds_path
+
+
+def _fit(run_dir: Path, ds: TrajectoryDataset, ds_path: Path, fit_dictionary: str,
+         fit_drift: bool, progress: bool, log: Callable[[str], None]
+         ) -> tuple[Any, dict[str, Any]]:
+    """Generator EDMD on the dataset, ``model.npz`` written; the "fields" operators and the
+    data summary recorded with the model."""
+    log(f"[2/4] generator EDMD ({fit_dictionary}, drift {'fitted' if fit_drift else 'known = 0'})"
+        f" on {ds.n_samples} samples / {ds.n_episodes} episodes")
+    est = GeneratorEDMD(fit_dictionary, fit_drift=fit_drift,
+                        derivatives="xdot" if ds.has_xdot else "finite_difference",
+                        progress=progress).fit_dataset(ds)
+    data_summary = {
+        "path": str(ds_path), "n_samples": int(ds.n_samples), "n_episodes": int(ds.n_episodes),
+        "dt": float(ds.dt), "robot": ds.robot_name,
+        "model_hash": (ds.attrs.get("robot") or {}).get("model_hash"),
+        "seed": ds.attrs.get("seed"), "schema": ds.attrs.get("schema"),
+    }
+    model = OperatorModel.from_estimator(
+        est, data=data_summary,
+        settings={"dictionary": fit_dictionary, "fit_drift": fit_drift},
+    )
+    model.save(run_dir / "model.npz")
+    return model.operators("fields"), data_summary
+
+
+def _synthesize(prob: NavigationProblem, operators: Any, dictionary: str | None,
+                solver: str | None, method: str, log: Callable[[str], None]
+                ) -> tuple[Any, str | None, str]:
+    """The problem's stabilising mechanism when it names one, else ``method``; the result,
+    the synthesis dictionary and the solver."""
+    syn_dict = dictionary or prob.synthesis.get("dictionary")
+    syn_solver = solver or prob.synthesis.get("solver", "highs")
+    kind = str(prob.stabilization.get("kind", "none"))
+    log(f"[3/4] synthesis ({method if kind == 'none' else 'stabilized'}, "
+        f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
+    if method not in PIPELINE_METHODS:
+        raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
+    if kind != "none":  # the stabilising mechanisms (absorbing set, alternating)
+        return stabilize(prob, operators, syn_dict), syn_dict, syn_solver
+    if method == "concentrated":
+        syn = synthesize_concentrated(prob, operators, solver=syn_solver)
+        return syn, syn.controller.dictionary.spec, syn_solver
+    return synthesize(prob, operators, dictionary=syn_dict, solver=syn_solver), syn_dict, syn_solver
+
+
 def run_pipeline(
     out: str | Path,
     *,
@@ -153,58 +215,22 @@ def run_pipeline(
 
     # 1. data
     t0 = time.perf_counter()
-    if collect:
-        ds_path = run_dir / "dataset.zarr"
-        log(f"[1/4] collecting {collect_episodes} episodes x {collect_steps} steps -> {ds_path}")
-        collect_data(ds_path, prob.robot, n_episodes=collect_episodes, n_steps=collect_steps,
-                     box=prob.box, seed=seed, overwrite=True, progress=progress)
-    else:
-        ds_path = Path(dataset) if dataset is not None else default_dataset_path()
-        if not ds_path.exists():
-            raise DensnavError(f"{ds_path}: dataset not found (pass --collect to collect one)")
-        log(f"[1/4] dataset {ds_path}")
+    ds_path = _dataset(run_dir, prob, dataset, collect, collect_episodes, collect_steps, seed,
+                       progress, log)
     ds = TrajectoryDataset.open(ds_path)
     paths["dataset"] = ds_path
     timings["data"] = time.perf_counter() - t0
 
     # 2. fit
     t0 = time.perf_counter()
-    log(f"[2/4] generator EDMD ({fit_dictionary}, drift {'fitted' if fit_drift else 'known = 0'})"
-        f" on {ds.n_samples} samples / {ds.n_episodes} episodes")
-    est = GeneratorEDMD(fit_dictionary, fit_drift=fit_drift,
-                        derivatives="xdot" if ds.has_xdot else "finite_difference",
-                        progress=progress).fit_dataset(ds)
-    data_summary = {
-        "path": str(ds_path), "n_samples": int(ds.n_samples), "n_episodes": int(ds.n_episodes),
-        "dt": float(ds.dt), "robot": ds.robot_name,
-        "model_hash": (ds.attrs.get("robot") or {}).get("model_hash"),
-        "seed": ds.attrs.get("seed"), "schema": ds.attrs.get("schema"),
-    }
-    model = OperatorModel.from_estimator(
-        est, data=data_summary,
-        settings={"dictionary": fit_dictionary, "fit_drift": fit_drift},
-    )
-    model.save(run_dir / "model.npz")
+    operators, data_summary = _fit(run_dir, ds, ds_path, fit_dictionary, fit_drift, progress,
+                                   log)
     paths["model"] = run_dir / "model.npz"
-    operators = model.operators("fields")
     timings["fit"] = time.perf_counter() - t0
 
     # 3. synthesise
     t0 = time.perf_counter()
-    syn_dict = dictionary or prob.synthesis.get("dictionary")
-    syn_solver = solver or prob.synthesis.get("solver", "highs")
-    kind = str(prob.stabilization.get("kind", "none"))
-    log(f"[3/4] synthesis ({method if kind == 'none' else 'stabilized'}, "
-        f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
-    if method not in PIPELINE_METHODS:
-        raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
-    if kind != "none":  # the stabilising mechanisms (absorbing set, alternating)
-        syn = stabilize(prob, operators, syn_dict)
-    elif method == "concentrated":
-        syn = synthesize_concentrated(prob, operators, solver=syn_solver)
-        syn_dict = syn.controller.dictionary.spec
-    else:
-        syn = synthesize(prob, operators, dictionary=syn_dict, solver=syn_solver)
+    syn, syn_dict, syn_solver = _synthesize(prob, operators, dictionary, solver, method, log)
     controller = syn.controller
     controller.save(run_dir / "controller.npz")
     paths["controller"] = run_dir / "controller.npz"
@@ -233,10 +259,7 @@ def run_pipeline(
         "fit_dictionary": fit_dictionary, "fit_drift": fit_drift, "dictionary": syn_dict,
         "solver": syn_solver, "method": method, "n_rollouts": n_rollouts, "seed": seed,
     }
-    summary = syn.summary() if hasattr(syn, "summary") else {
-        k: getattr(syn, k, None) for k in ("status", "objective_predicted", "n_variables",
-                                           "n_constraints", "build_seconds", "solve_seconds")}
-    doc = {"timings_seconds": timings, "synthesis": summary,
+    doc = {"timings_seconds": timings, "synthesis": syn.summary(),
            "provenance": provenance(**settings)}
     (run_dir / "pipeline.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     paths["pipeline"] = run_dir / "pipeline.json"

@@ -1,4 +1,4 @@
-"""Trajectory datasets: a zarr v3 store in the "replay buffer" layout (DESIGN section 2).
+"""Trajectory datasets: a zarr v3 store in the "replay buffer" layout (``docs/datasets.md``).
 
 Layout::
 
@@ -25,7 +25,6 @@ ignored, and so are trailing zero entries of ``episode_ends`` in a store that is
 from __future__ import annotations
 
 import math
-import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,27 +32,122 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.errors import DensnavError, check_finite
+from densnav_data.dataset_layout import (
+    CHUNK_ROWS,
+    DATA_ARRAYS,
+    SAMPLINGS,
+    SCHEMA,
+    SCHEMA_VERSION,
+    committed_ends,
+    is_zarr_store,
+)
+from densnav_data.dataset_writer import DatasetWriter, prepare_output
+from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 
-SCHEMA = "densnav.trajectories"
-SCHEMA_VERSION = 1
-CHUNK_ROWS = 65536
-DATA_ARRAYS = ("x", "u", "xdot", "t")
-SAMPLINGS = ("end_of_hold", "start_of_hold", "unknown")
+# the writer's names are importable from here too (the dataset module is the format's front)
+__all__ = ["CHUNK_ROWS", "DATA_ARRAYS", "SAMPLINGS", "SCHEMA", "SCHEMA_VERSION", "Chunk",
+           "DatasetWriter", "TrajectoryDataset", "prepare_output"]
 
 
-def _compressors():
-    from zarr.codecs import BloscCodec, BloscShuffle
+def _open_group(p: Path) -> Any:
+    """The zarr group at ``p`` (a DensnavError for anything else)."""
+    import zarr
 
-    return [BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.bitshuffle)]
+    if not p.exists():
+        raise DensnavError(f"{p}: no such dataset")
+    if not p.is_dir() or not is_zarr_store(p):
+        raise DensnavError(f"{p}: not a zarr store (expected a directory with zarr.json)")
+    try:
+        return zarr.open_group(str(p), mode="r")
+    except Exception as exc:  # noqa: BLE001 - any zarr failure is a bad store
+        raise DensnavError(
+            f"{p}: not a readable zarr group ({type(exc).__name__}: {exc})"
+        ) from exc
 
 
-def _is_zarr_store(path: Path) -> bool:
-    return (path / "zarr.json").is_file() or (path / ".zgroup").is_file()
+def _check_attrs(p: Path, attrs: dict[str, Any]) -> None:
+    """Schema and version, ``dt`` > 0, non-empty state and control names."""
+    schema = attrs.get("schema")
+    if schema != SCHEMA:
+        raise DensnavError(
+            f"{p}: not a densnav trajectory dataset (schema {schema!r}, expected {SCHEMA!r})"
+        )
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DensnavError(
+            f"{p}: schema_version {version!r} is not supported "
+            f"(this densnav reads version {SCHEMA_VERSION})"
+        )
+    dt = attrs.get("dt")
+    if (
+        not isinstance(dt, int | float)
+        or isinstance(dt, bool)
+        or not math.isfinite(dt)
+        or dt <= 0
+    ):
+        raise DensnavError(f"{p}: attribute dt must be a finite number > 0, got {dt!r}")
+    for key in ("state_names", "control_names"):
+        names = attrs.get(key)
+        if not isinstance(names, list) or not names:
+            raise DensnavError(f"{p}: attribute {key} must be a non-empty list, got {names!r}")
 
 
-# ============================================================================ reading
+def _check_arrays(p: Path, group: Any, attrs: dict[str, Any]) -> dict[str, Any]:
+    """The data arrays present, each of the shape its names say."""
+    for key in ("x", "u", "t"):
+        if f"data/{key}" not in group:
+            raise DensnavError(f"{p}: missing array data/{key}")
+    if "meta/episode_ends" not in group:
+        raise DensnavError(f"{p}: missing array meta/episode_ends")
+    arrays = {k: group[f"data/{k}"] for k in DATA_ARRAYS if f"data/{k}" in group}
+    n_state = len(attrs.get("state_names", []))
+    n_inputs = len(attrs.get("control_names", []))
+    expect = {"x": (2, n_state), "u": (2, n_inputs), "xdot": (2, n_state), "t": (1, None)}
+    for k, a in arrays.items():
+        ndim, width = expect[k]
+        if a.ndim != ndim or (width is not None and a.shape[1] != width):
+            want = "(T,)" if ndim == 1 else f"(T, {width})"
+            raise DensnavError(f"{p}: data/{k} has shape {a.shape}, expected {want}")
+    return arrays
+
+
+def _read_ends(p: Path, group: Any, attrs: dict[str, Any], arrays: dict[str, Any]
+               ) -> np.ndarray:
+    """The committed episode ends: strictly increasing, within the data; a complete store's
+    arrays all end at the last one."""
+    ends_arr = group["meta/episode_ends"]
+    if ends_arr.ndim != 1 or not np.issubdtype(ends_arr.dtype, np.integer):
+        raise DensnavError(
+            f"{p}: meta/episode_ends must be a 1-D integer array, got shape {ends_arr.shape} "
+            f"dtype {ends_arr.dtype}"
+        )
+    ends = np.asarray(ends_arr[:], dtype=np.int64)
+    if attrs.get("status") != "complete":
+        ends = committed_ends(ends)
+    if ends.size:
+        steps = np.diff(np.concatenate([[0], ends]))
+        if np.any(steps <= 0):
+            k = int(np.flatnonzero(steps <= 0)[0])
+            raise DensnavError(
+                f"{p}: meta/episode_ends must be strictly increasing and positive; entry {k} "
+                f"is {int(ends[k])} after {int(ends[k - 1]) if k else 0}"
+            )
+    n = int(ends[-1]) if ends.size else 0
+    for k, a in arrays.items():
+        if a.shape[0] < n:
+            raise DensnavError(
+                f"{p}: meta/episode_ends reaches row {n} but data/{k} has only "
+                f"{a.shape[0]} rows"
+            )
+    if attrs.get("status") == "complete":
+        lengths = {k: a.shape[0] for k, a in arrays.items()}
+        if len(set(lengths.values()) | {n}) > 1:
+            desc = ", ".join(f"data/{k} {v}" for k, v in lengths.items())
+            raise DensnavError(f"{p}: mismatched lengths ({desc}; episode_ends[-1] {n})")
+    return ends
+
+
 @dataclass
 class Chunk:
     """A block of whole episodes: rows of ``x, u, xdot (or None), t`` and their episode index."""
@@ -97,86 +191,12 @@ class TrajectoryDataset:
             episode_ends not increasing or past the data length, mismatched lengths,
             NaN/Inf values, dt <= 0.
         """
-        import zarr
-
         p = Path(path)
-        if not p.exists():
-            raise DensnavError(f"{p}: no such dataset")
-        if not p.is_dir() or not _is_zarr_store(p):
-            raise DensnavError(f"{p}: not a zarr store (expected a directory with zarr.json)")
-        try:
-            group = zarr.open_group(str(p), mode="r")
-        except Exception as exc:  # noqa: BLE001 - any zarr failure is a bad store
-            raise DensnavError(
-                f"{p}: not a readable zarr group ({type(exc).__name__}: {exc})"
-            ) from exc
+        group = _open_group(p)
         attrs = dict(group.attrs)
-        schema = attrs.get("schema")
-        if schema != SCHEMA:
-            raise DensnavError(
-                f"{p}: not a densnav trajectory dataset (schema {schema!r}, expected {SCHEMA!r})"
-            )
-        version = attrs.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise DensnavError(
-                f"{p}: schema_version {version!r} is not supported "
-                f"(this densnav reads version {SCHEMA_VERSION})"
-            )
-        dt = attrs.get("dt")
-        if (
-            not isinstance(dt, int | float)
-            or isinstance(dt, bool)
-            or not math.isfinite(dt)
-            or dt <= 0
-        ):
-            raise DensnavError(f"{p}: attribute dt must be a finite number > 0, got {dt!r}")
-        for key in ("state_names", "control_names"):
-            names = attrs.get(key)
-            if not isinstance(names, list) or not names:
-                raise DensnavError(f"{p}: attribute {key} must be a non-empty list, got {names!r}")
-        for key in ("x", "u", "t"):
-            if f"data/{key}" not in group:
-                raise DensnavError(f"{p}: missing array data/{key}")
-        if "meta/episode_ends" not in group:
-            raise DensnavError(f"{p}: missing array meta/episode_ends")
-        arrays = {k: group[f"data/{k}"] for k in DATA_ARRAYS if f"data/{k}" in group}
-        n_state = len(attrs.get("state_names", []))
-        n_inputs = len(attrs.get("control_names", []))
-        expect = {"x": (2, n_state), "u": (2, n_inputs), "xdot": (2, n_state), "t": (1, None)}
-        for k, a in arrays.items():
-            ndim, width = expect[k]
-            if a.ndim != ndim or (width is not None and a.shape[1] != width):
-                want = "(T,)" if ndim == 1 else f"(T, {width})"
-                raise DensnavError(f"{p}: data/{k} has shape {a.shape}, expected {want}")
-        ends_arr = group["meta/episode_ends"]
-        if ends_arr.ndim != 1 or not np.issubdtype(ends_arr.dtype, np.integer):
-            raise DensnavError(
-                f"{p}: meta/episode_ends must be a 1-D integer array, got shape {ends_arr.shape} "
-                f"dtype {ends_arr.dtype}"
-            )
-        ends = np.asarray(ends_arr[:], dtype=np.int64)
-        if attrs.get("status") != "complete":
-            ends = _committed_ends(ends)
-        if ends.size:
-            steps = np.diff(np.concatenate([[0], ends]))
-            if np.any(steps <= 0):
-                k = int(np.flatnonzero(steps <= 0)[0])
-                raise DensnavError(
-                    f"{p}: meta/episode_ends must be strictly increasing and positive; entry {k} "
-                    f"is {int(ends[k])} after {int(ends[k - 1]) if k else 0}"
-                )
-        n = int(ends[-1]) if ends.size else 0
-        for k, a in arrays.items():
-            if a.shape[0] < n:
-                raise DensnavError(
-                    f"{p}: meta/episode_ends reaches row {n} but data/{k} has only "
-                    f"{a.shape[0]} rows"
-                )
-        if attrs.get("status") == "complete":
-            lengths = {k: a.shape[0] for k, a in arrays.items()}
-            if len(set(lengths.values()) | {n}) > 1:
-                desc = ", ".join(f"data/{k} {v}" for k, v in lengths.items())
-                raise DensnavError(f"{p}: mismatched lengths ({desc}; episode_ends[-1] {n})")
+        _check_attrs(p, attrs)
+        arrays = _check_arrays(p, group, attrs)
+        ends = _read_ends(p, group, attrs, arrays)
         ds = cls(p, group, attrs, ends)
         if check_values:
             ds._check_values()
@@ -369,223 +389,3 @@ class TrajectoryDataset:
         if box is not None:
             lines.append(f"  domain lo={list(box.lo)} hi={list(box.hi)}")
         return "\n".join(lines)
-
-
-# ============================================================================ writing
-def _committed_ends(ends: np.ndarray) -> np.ndarray:
-    """The episode ends a writer committed: a trailing run of zeros is dropped.
-
-    The writer grows ``meta/episode_ends`` (a metadata write) before it writes the new ends
-    (a chunk write); a writer killed between the two leaves entries that read as the fill
-    value 0, which no committed end can be (ends are positive). Only for stores that are not
-    ``complete``.
-    """
-    nonzero = np.flatnonzero(ends != 0)
-    return ends[: int(nonzero[-1]) + 1 if nonzero.size else 0]
-
-
-def prepare_output(path: str | Path, overwrite: bool) -> Path:
-    """Check that ``path`` may receive a new dataset; remove an old store when ``overwrite``.
-
-    Refuses an existing path unless ``overwrite``; even then only a zarr store or an empty
-    directory is removed (never an arbitrary file or folder).
-    """
-    p = Path(path)
-    if p.exists():
-        empty_dir = p.is_dir() and not any(p.iterdir())
-        is_store = p.is_dir() and _is_zarr_store(p)
-        if not overwrite and not empty_dir:
-            what = "a dataset" if is_store else "something"
-            raise DensnavError(f"{p}: already holds {what}; pass --overwrite to replace it")
-        if not (is_store or empty_dir):
-            raise DensnavError(f"{p}: exists and is not a zarr store; refusing to overwrite it")
-        shutil.rmtree(p)
-    return p
-
-
-class DatasetWriter:
-    """Append episodes to a new trajectory dataset.
-
-    Episodes are buffered and flushed once the buffer holds at least ``chunk_rows`` rows (and at
-    :meth:`close`); each flush writes the data rows first, then the episode ends that commit them.
-
-    Parameters
-    ----------
-    path
-        Output store (``*.zarr``). An existing path is refused unless ``overwrite``.
-    state_names, control_names
-        Names of the state and input columns (n and m).
-    dt
-        Sampling period (s), > 0.
-    has_xdot
-        Whether episodes carry ``xdot``.
-    attrs
-        Further root attributes (robot, excitation, seed, provenance, sampling...). Must be
-        JSON-able.
-    state_units, control_units
-        Units per column (default ``""``).
-    box
-        Domain of the state, recorded as ``domain``.
-    chunk_rows
-        Rows per zarr chunk (and minimum flush size).
-    overwrite
-        Replace an existing dataset at ``path``.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        state_names: list[str],
-        control_names: list[str],
-        dt: float,
-        has_xdot: bool = True,
-        attrs: dict | None = None,
-        state_units: list[str] | None = None,
-        control_units: list[str] | None = None,
-        box: Box | None = None,
-        chunk_rows: int = CHUNK_ROWS,
-        overwrite: bool = False,
-    ) -> None:
-        import zarr
-
-        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
-            raise DensnavError(f"dt must be a finite number > 0, got {dt!r}")
-        if chunk_rows <= 0:
-            raise DensnavError(f"chunk_rows must be > 0, got {chunk_rows}")
-        self.n = len(state_names)
-        self.m = len(control_names)
-        if box is not None:
-            box.check_dim(self.n, "dataset domain")
-        self.path = prepare_output(path, overwrite)
-        self.has_xdot = has_xdot
-        self.chunk_rows = int(chunk_rows)
-        sampling = (attrs or {}).get("sampling", "unknown")
-        if sampling not in SAMPLINGS:
-            raise DensnavError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
-        root_attrs = {
-            "schema": SCHEMA,
-            "schema_version": SCHEMA_VERSION,
-            "dt": float(dt),
-            "state_names": list(state_names),
-            "state_units": list(state_units or [""] * self.n),
-            "control_names": list(control_names),
-            "control_units": list(control_units or [""] * self.m),
-            "domain": box.to_dict() if box is not None else None,
-            "sampling": sampling,
-            "status": "writing",
-        } | {k: v for k, v in (attrs or {}).items() if k != "sampling"}
-        self._root = zarr.open_group(str(self.path), mode="w-", zarr_format=3)
-        self._root.attrs.update(root_attrs)
-        data = self._root.require_group("data")
-        meta = self._root.require_group("meta")
-        widths = {"x": self.n, "u": self.m, "xdot": self.n, "t": None}
-        self._arrays = {}
-        for key, width in widths.items():
-            if key == "xdot" and not has_xdot:
-                continue
-            shape = (0,) if width is None else (0, width)
-            chunks = (self.chunk_rows,) if width is None else (self.chunk_rows, width)
-            self._arrays[key] = data.create_array(
-                key,
-                shape=shape,
-                chunks=chunks,
-                dtype="float64",
-                compressors=_compressors(),
-                fill_value=0.0,
-            )
-        self._ends = meta.create_array(
-            "episode_ends", shape=(0,), chunks=(65536,), dtype="int64", fill_value=0
-        )
-        self._buffer: list[dict[str, np.ndarray]] = []
-        self._buffer_rows = 0
-        self.n_rows = 0
-        self.n_episodes = 0
-        self.closed = False
-
-    # ------------------------------------------------------------------ appending
-    def append_episode(
-        self,
-        x: np.ndarray,
-        u: np.ndarray,
-        xdot: np.ndarray | None = None,
-        t: np.ndarray | None = None,
-    ) -> None:
-        """Buffer one episode (rows of ``x (T, n)``, ``u (T, m)``, ``xdot (T, n)``, ``t (T,)``).
-
-        ``t`` defaults to ``(k + 1) dt``. Empty episodes are refused (episode ends increase
-        strictly).
-        """
-        if self.closed:
-            raise DensnavError(f"{self.path}: writer is closed")
-        x = np.asarray(x, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        T = x.shape[0] if x.ndim == 2 else -1
-        if x.ndim != 2 or x.shape[1] != self.n or T == 0:
-            raise DensnavError(f"episode x must have shape (T>0, {self.n}), got {x.shape}")
-        if u.shape != (T, self.m):
-            raise DensnavError(f"episode u must have shape ({T}, {self.m}), got {u.shape}")
-        rows = {"x": x, "u": u}
-        if self.has_xdot:
-            if xdot is None:
-                raise DensnavError("episode xdot is required (dataset was created with xdot)")
-            xdot = np.asarray(xdot, dtype=np.float64)
-            if xdot.shape != (T, self.n):
-                raise DensnavError(
-                    f"episode xdot must have shape ({T}, {self.n}), got {xdot.shape}"
-                )
-            rows["xdot"] = xdot
-        if t is None:
-            t = (np.arange(T) + 1.0) * float(self._root.attrs["dt"])
-        t = np.asarray(t, dtype=np.float64).reshape(-1)
-        if t.shape != (T,):
-            raise DensnavError(f"episode t must have shape ({T},), got {t.shape}")
-        rows["t"] = t
-        for name, val in rows.items():
-            check_finite(
-                name, val, where=f"{self.path} episode {self.n_episodes + len(self._buffer)}"
-            )
-        self._buffer.append(rows)
-        self._buffer_rows += T
-        if self._buffer_rows >= self.chunk_rows:
-            self.flush()
-
-    def flush(self) -> None:
-        """Write buffered episodes: data rows first, then their episode ends."""
-        if not self._buffer:
-            return
-        start = self.n_rows
-        stop = start + self._buffer_rows
-        for key, arr in self._arrays.items():
-            block = np.concatenate([ep[key] for ep in self._buffer], axis=0)
-            arr.resize((stop,) + arr.shape[1:])
-            arr[start:stop] = block
-        lengths = np.array([ep["x"].shape[0] for ep in self._buffer], dtype=np.int64)
-        ends = start + np.cumsum(lengths)
-        e0 = self.n_episodes
-        self._ends.resize((e0 + ends.size,))
-        self._ends[e0:] = ends
-        self.n_rows = stop
-        self.n_episodes += ends.size
-        self._buffer.clear()
-        self._buffer_rows = 0
-
-    def update_attrs(self, **attrs: Any) -> None:
-        """Add or replace root attributes (JSON-able)."""
-        self._root.attrs.update(attrs)
-
-    def close(self, status: str = "complete", **attrs: Any) -> None:
-        """Flush and mark the store ``status`` (``"complete"`` or ``"interrupted"``)."""
-        if self.closed:
-            return
-        self.flush()
-        self._root.attrs.update(
-            attrs | {"status": status, "n_episodes": self.n_episodes, "n_samples": self.n_rows}
-        )
-        self.closed = True
-
-    def __enter__(self) -> DatasetWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        self.close("complete" if exc_type is None else "interrupted")

@@ -240,19 +240,9 @@ def import_csv(
     episodes = _episode_slices(id_arr, str(p), lines)
     dt = _resolve_dt(t, episodes, dt, str(p), lines)
     return write_log_dataset(
-        out,
-        x=x,
-        u=u,
-        xdot=xdot,
-        t=t,
-        episodes=episodes,
-        dt=dt,
-        state_names=list(state_columns),
-        control_names=list(control_columns),
-        source=str(p),
-        sampling=sampling,
-        box=box,
-        overwrite=overwrite,
+        out, x=x, u=u, xdot=xdot, t=t, episodes=episodes, dt=dt,
+        state_names=list(state_columns), control_names=list(control_columns),
+        source=str(p), sampling=sampling, box=box, overwrite=overwrite,
     )
 
 
@@ -297,6 +287,40 @@ def import_npz(
         Missing file or key (named), wrong shapes (named), NaN/Inf, non-uniform time, dt <= 0.
     """
     p = Path(path)
+    x, u, xdot, t, ids, ends, dt = _read_npz(p, x_key, u_key, xdot_key, episode_key,
+                                              episode_ends_key, time_key, dt)
+    N = x.shape[0]
+    if ids is not None:
+        episodes = _episode_slices(ids, str(p))
+    elif ends is not None:
+        ends = np.asarray(ends).reshape(-1).astype(np.int64)
+        steps = np.diff(np.concatenate([[0], ends]))
+        if ends.size == 0 or np.any(steps <= 0) or ends[-1] != N:
+            raise DensnavError(
+                f"{p}: episode_ends must increase strictly and end at {N}, got {ends.tolist()[:8]}"
+            )
+        starts = np.concatenate([[0], ends[:-1]])
+        episodes = [slice(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
+    else:
+        episodes = [slice(0, N)]
+    for name, arr in (("x", x), ("u", u), ("xdot", xdot), ("t", t)):
+        if arr is not None:
+            check_finite(name, arr, where=str(p))
+    dt = _resolve_dt(t, episodes, dt, str(p))
+    n, m = x.shape[1], u.shape[1]
+    return write_log_dataset(
+        out, x=x, u=u, xdot=xdot, t=t, episodes=episodes, dt=dt,
+        state_names=state_names or [f"x{i}" for i in range(n)],
+        control_names=control_names or [f"u{j}" for j in range(m)],
+        source=str(p), sampling=sampling, box=box, overwrite=overwrite,
+    )
+
+
+def _read_npz(p: Path, x_key: str, u_key: str, xdot_key: str | None, episode_key: str | None,
+              episode_ends_key: str | None, time_key: str | None, dt: float | None) -> tuple:
+    """The arrays of an NPZ log (named keys required, defaults optional), shapes checked:
+    x (N, n), u (N, m), xdot (N, n) or None, t (N,) or None, episode ids (N,) or None, episode
+    ends or None, and dt (a scalar ``dt`` entry when not given)."""
     if not p.is_file():
         raise DensnavError(f"{p}: no such NPZ file")
     try:
@@ -355,35 +379,4 @@ def import_npz(
         ids = np.asarray(ids).reshape(-1)
         if ids.shape != (N,):
             raise DensnavError(f"{p}: episode ids have shape {ids.shape}, expected ({N},)")
-        episodes = _episode_slices(ids, str(p))
-    elif ends is not None:
-        ends = np.asarray(ends).reshape(-1).astype(np.int64)
-        steps = np.diff(np.concatenate([[0], ends]))
-        if ends.size == 0 or np.any(steps <= 0) or ends[-1] != N:
-            raise DensnavError(
-                f"{p}: episode_ends must increase strictly and end at {N}, got {ends.tolist()[:8]}"
-            )
-        starts = np.concatenate([[0], ends[:-1]])
-        episodes = [slice(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
-    else:
-        episodes = [slice(0, N)]
-    for name, arr in (("x", x), ("u", u), ("xdot", xdot), ("t", t)):
-        if arr is not None:
-            check_finite(name, arr, where=str(p))
-    dt = _resolve_dt(t, episodes, dt, str(p))
-    n, m = x.shape[1], u.shape[1]
-    return write_log_dataset(
-        out,
-        x=x,
-        u=u,
-        xdot=xdot,
-        t=t,
-        episodes=episodes,
-        dt=dt,
-        state_names=state_names or [f"x{i}" for i in range(n)],
-        control_names=control_names or [f"u{j}" for j in range(m)],
-        source=str(p),
-        sampling=sampling,
-        box=box,
-        overwrite=overwrite,
-    )
+    return x, u, xdot, t, ids, ends, dt

@@ -183,6 +183,9 @@ def collect(
     Returns
     -------
     CollectResult
+
+    Length: one loop over batches holds the writer, the stop flag and the SIGINT handler
+    together, so that an interrupt always leaves a valid store; it is not split.
     """
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):

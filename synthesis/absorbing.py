@@ -217,3 +217,9 @@ class StabilizationResult:
     coefficients: dict[str, np.ndarray]
     settings: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able summary (the run folder's ``pipeline.json``)."""
+        return {k: getattr(self, k) for k in ("status", "objective_predicted", "n_variables",
+                                              "n_constraints", "build_seconds",
+                                              "solve_seconds")}

@@ -180,6 +180,111 @@ class _Model:
         return out
 
 
+def _linear_constraints(problem: NavigationProblem, operators: GeneratorOperators,
+                        u_dict: Dictionary, mod: _Model, nset: AbsorbingSet, Gp: np.ndarray,
+                        u_max: np.ndarray, grid: int, multiplier: float | None, alpha: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The exact linear constraints on Theta: |u| <= u_max on the grid, no outflow on the
+    faces, inflow into N, and Rantzer's condition on u itself (``multiplier``: eps, or None)."""
+    m, P = mod.m, mod.P
+    phiG = u_dict.eval(Gp)
+    Xb, Nb = boundary_points(problem.box, 2 * grid)
+    fb = np.einsum("bjn,bn->bj", model_fields(operators, Xb), Nb)
+    phib = u_dict.eval(Xb)
+    rows, rhs = [], []
+    for j in range(m):
+        for sgn in (1.0, -1.0):
+            R = np.zeros((Gp.shape[0], m, P))
+            R[:, j, :] = sgn * phiG
+            rows.append(R.reshape(Gp.shape[0], -1))
+            rhs.append(np.full(Gp.shape[0], u_max[j]))
+    rows.append(np.einsum("bj,bp->bjp", fb[:, 1:], phib).reshape(Xb.shape[0], -1))
+    rhs.append(-fb[:, 0])
+    rows.append(-np.einsum("lj,lp->ljp", mod.fnu[:, 1:], mod.phiS).reshape(mod.fnu.shape[0], -1))
+    rhs.append(mod.fnu[:, 0])
+    if multiplier is not None:
+        y = Gp - nset.center
+        r2 = np.einsum("ij,ij->i", y, y)
+        FG = model_fields(operators, Gp)
+        divF = model_divergence(operators, Gp)
+        gphi = u_dict.grad(Gp)  # (G, P, n)
+        Rm = np.empty((Gp.shape[0], m, P))
+        for j in range(m):
+            radial = np.einsum("gn,gn->g", y, FG[:, j + 1, :]) / r2
+            Rm[:, j, :] = -(np.einsum("gpn,gn->gp", gphi, FG[:, j + 1, :])
+                            + u_dict.eval(Gp) * (divF[:, j + 1] - alpha * radial)[:, None])
+        rad0 = np.einsum("gn,gn->g", y, FG[:, 0, :]) / r2
+        rows.append(Rm.reshape(Gp.shape[0], -1))
+        rhs.append(divF[:, 0] - alpha * rad0 - float(multiplier))
+    return np.concatenate(rows), np.concatenate(rhs)
+
+
+def _slp(mod: _Model, theta: np.ndarray, ev: dict[str, Any], A_lin: np.ndarray,
+         b_lin: np.ndarray, budget: float, mass: float, iterations: int, trust: float,
+         positivity_tol: float, progress: bool
+         ) -> tuple[np.ndarray, dict[str, Any], list[float], float]:
+    """Sequential linear programming in Theta with a trust region: each step solves one LP in
+    the step of the linearisation about the current u, accepted when the exactly re-solved
+    objective improves, the budget (per unit mass) holds and rho, rho' stay
+    (numerically) nonnegative. Returns theta, its evaluation, the accepted objectives and the
+    LP solve time."""
+    history = [ev["J"]]
+    delta = float(trust)
+    t_solve = 0.0
+    # Galerkin transport densities dip slightly below zero; do not let that grow beyond
+    # max(positivity_tol, 1.5 x the initial dip) of the maximum
+    tol_r = max(positivity_tol,
+                -1.5 * float(np.min(ev["rho_grid"]) / np.max(np.abs(ev["rho_grid"]))))
+    tol_p = max(positivity_tol,
+                -1.5 * float(np.min(ev["rhop_grid"]) / np.max(np.abs(ev["rhop_grid"]))))
+
+    def floor_of(e: dict[str, Any]) -> tuple[float, float]:
+        return (-tol_r * float(np.max(np.abs(e["rho_grid"]))),
+                -tol_p * float(np.max(np.abs(e["rhop_grid"]))))
+
+    def positive(e: dict[str, Any]) -> bool:
+        f1, f2 = floor_of(e)
+        return bool(np.min(e["rho_grid"]) >= f1 and np.min(e["rhop_grid"]) >= f2)
+
+    for it in range(iterations):
+        f1, f2 = floor_of(ev)
+        A_ub = np.vstack([A_lin, ev["dB"].ravel()[None, :], -ev["dRho"], -ev["dRhop"]])
+        b_ub = np.concatenate([b_lin - A_lin @ theta.ravel(), [budget * mass - ev["budget"]],
+                               np.maximum(ev["rho_grid"] - f1, 0.0),
+                               np.maximum(ev["rhop_grid"] - f2, 0.0)])
+        ts = time.perf_counter()
+        res = scipy.optimize.linprog(-ev["dJ"].ravel(), A_ub=A_ub, b_ub=b_ub,
+                                     bounds=[(-delta, delta)] * theta.size, method="highs")
+        t_solve += time.perf_counter() - ts
+        if res.status != 0 or res.x is None:
+            delta *= 0.5
+            if delta < 1e-4:
+                break
+            continue
+        step = res.x.reshape(theta.shape)
+        cand = theta + step
+        ev_c = mod.evaluate(cand)
+        ok = (ev_c["J"] > ev["J"] and 0 <= ev_c["budget"] <= budget * mass * (1 + 1e-9)
+              and positive(ev_c))
+        if progress:
+            print(f"iter {it}: J {ev['J']:.3f} -> {ev_c['J']:.3f}, time "
+                  f"{ev_c['budget'] / mass:.2f}, trust {delta:.3g}, {'accept' if ok else 'reject'}")
+        if ok:
+            gain_pred = float(ev["dJ"].ravel() @ step.ravel())
+            ratio = (ev_c["J"] - ev["J"]) / max(gain_pred, 1e-300)
+            theta, ev = cand, ev_c
+            history.append(ev["J"])
+            if ratio > 0.5:
+                delta *= 1.5
+            if abs(history[-1] - history[-2]) < 1e-6 * abs(history[-1]):
+                break
+        else:
+            delta *= 0.4
+            if delta < 1e-4:
+                break
+    return theta, ev, history, t_solve
+
+
 def synthesize_alternating(
     problem: NavigationProblem,
     operators: GeneratorOperators,
@@ -264,45 +369,11 @@ def synthesize_alternating(
     mod = _Model(problem, operators, dictionary, u_dict, nset, rate, w0, quadrature_nodes,
                  disk_nodes, circle_points, diffusion, Gp)
     mass = problem.initial.mass
-    # exact linear constraints on Theta: |u| <= u_max on the grid, no outflow, inflow into N
-    phiG = u_dict.eval(Gp)
-    Xb, Nb = boundary_points(problem.box, 2 * grid)
-    Fb = model_fields(operators, Xb)
-    fb = np.einsum("bjn,bn->bj", Fb, Nb)
-    phib = u_dict.eval(Xb)
-    P = mod.P
-    rows, rhs = [], []
-    for j in range(m):
-        for sgn in (1.0, -1.0):
-            R = np.zeros((Gp.shape[0], m, P))
-            R[:, j, :] = sgn * phiG
-            rows.append(R.reshape(Gp.shape[0], -1))
-            rhs.append(np.full(Gp.shape[0], u_max[j]))
-    Rb = np.einsum("bj,bp->bjp", fb[:, 1:], phib).reshape(Xb.shape[0], -1)
-    rows.append(Rb)
-    rhs.append(-fb[:, 0])
-    Rs = -np.einsum("lj,lp->ljp", mod.fnu[:, 1:], mod.phiS).reshape(mod.fnu.shape[0], -1)
-    rows.append(Rs)
-    rhs.append(mod.fnu[:, 0])
-    if multiplier is not None:
-        y = Gp - nset.center
-        r2 = np.einsum("ij,ij->i", y, y)
-        FG = model_fields(operators, Gp)
-        divF = model_divergence(operators, Gp)
-        gphi = u_dict.grad(Gp)  # (G, P, n)
-        Rm = np.empty((Gp.shape[0], m, P))
-        for j in range(m):
-            radial = np.einsum("gn,gn->g", y, FG[:, j + 1, :]) / r2
-            Rm[:, j, :] = -(np.einsum("gpn,gn->gp", gphi, FG[:, j + 1, :])
-                            + u_dict.eval(Gp) * (divF[:, j + 1] - alpha * radial)[:, None])
-        rad0 = np.einsum("gn,gn->g", y, FG[:, 0, :]) / r2
-        rows.append(Rm.reshape(Gp.shape[0], -1))
-        rhs.append(divF[:, 0] - alpha * rad0 - float(multiplier))
-    A_lin = np.concatenate(rows)
-    b_lin = np.concatenate(rhs)
+    A_lin, b_lin = _linear_constraints(problem, operators, u_dict, mod, nset, Gp, u_max, grid,
+                                       multiplier, alpha)
     # start: u = -k (x - x_e), least squares in phi on the grid
     target = -initial_gain * (Gp - nset.center)
-    theta = np.linalg.lstsq(phiG, target, rcond=None)[0].T  # (m, P)
+    theta = np.linalg.lstsq(u_dict.eval(Gp), target, rcond=None)[0].T  # (m, P)
     ev = mod.evaluate(theta)
     if np.any(A_lin @ theta.ravel() > b_lin + 1e-9):
         raise DensnavError("stabilization (alternating): the initial feedback u = -initial_gain "
@@ -310,62 +381,9 @@ def synthesize_alternating(
     if ev["budget"] > budget * mass:
         raise DensnavError(f"stabilization (alternating): the initial feedback needs expected time "
                            f"{ev['budget'] / mass:.3g} > budget {budget:g}; raise the budget")
-    history = [ev["J"]]
     initial_objective = ev["J"]
-    delta = float(trust)
-    t_solve = 0.0
-
-    # Galerkin transport densities dip slightly below zero; do not let that grow beyond
-    # max(positivity_tol, 1.5 x the initial dip) of the maximum
-    tol_r = max(positivity_tol,
-                -1.5 * float(np.min(ev["rho_grid"]) / np.max(np.abs(ev["rho_grid"]))))
-    tol_p = max(positivity_tol,
-                -1.5 * float(np.min(ev["rhop_grid"]) / np.max(np.abs(ev["rhop_grid"]))))
-
-    def floor_of(e: dict[str, Any]) -> tuple[float, float]:
-        return (-tol_r * float(np.max(np.abs(e["rho_grid"]))),
-                -tol_p * float(np.max(np.abs(e["rhop_grid"]))))
-
-    def positive(e: dict[str, Any]) -> bool:
-        f1, f2 = floor_of(e)
-        return bool(np.min(e["rho_grid"]) >= f1 and np.min(e["rhop_grid"]) >= f2)
-
-    for it in range(int(iterations)):
-        f1, f2 = floor_of(ev)
-        A_ub = np.vstack([A_lin, ev["dB"].ravel()[None, :], -ev["dRho"], -ev["dRhop"]])
-        b_ub = np.concatenate([b_lin - A_lin @ theta.ravel(), [budget * mass - ev["budget"]],
-                               np.maximum(ev["rho_grid"] - f1, 0.0),
-                               np.maximum(ev["rhop_grid"] - f2, 0.0)])
-        ts = time.perf_counter()
-        res = scipy.optimize.linprog(-ev["dJ"].ravel(), A_ub=A_ub, b_ub=b_ub,
-                                     bounds=[(-delta, delta)] * theta.size, method="highs")
-        t_solve += time.perf_counter() - ts
-        if res.status != 0 or res.x is None:
-            delta *= 0.5
-            if delta < 1e-4:
-                break
-            continue
-        step = res.x.reshape(theta.shape)
-        cand = theta + step
-        ev_c = mod.evaluate(cand)
-        ok = (ev_c["J"] > ev["J"] and 0 <= ev_c["budget"] <= budget * mass * (1 + 1e-9)
-              and positive(ev_c))
-        if progress:
-            print(f"iter {it}: J {ev['J']:.3f} -> {ev_c['J']:.3f}, time "
-                  f"{ev_c['budget'] / mass:.2f}, trust {delta:.3g}, {'accept' if ok else 'reject'}")
-        if ok:
-            gain_pred = float(ev["dJ"].ravel() @ step.ravel())
-            ratio = (ev_c["J"] - ev["J"]) / max(gain_pred, 1e-300)
-            theta, ev = cand, ev_c
-            history.append(ev["J"])
-            if ratio > 0.5:
-                delta *= 1.5
-            if abs(history[-1] - history[-2]) < 1e-6 * abs(history[-1]):
-                break
-        else:
-            delta *= 0.4
-            if delta < 1e-4:
-                break
+    theta, ev, history, t_solve = _slp(mod, theta, ev, A_lin, b_lin, budget, mass,
+                                       int(iterations), float(trust), positivity_tol, progress)
     ctrl = PolynomialFeedback(u_dict, theta, u_max, nset, ev["J"], problem.to_dict())
     settings = {"kind": "alternating", "u_dictionary": u_dictionary, "radius": radius,
                 "gain": gain, "budget": budget, "iterations": iterations, "trust": trust,

@@ -130,11 +130,56 @@ def synthesize_absorbing(
     prog = build_program(problem, operators, dictionary,
                          certificate=False, **program_options)
     rho_name, rate = _single_rate(prog)
-    m = prog.n_inputs
-    lp = prog.lp
     nset = AbsorbingSet(np.asarray(problem.equilibrium, float), float(radius), float(gain),
                         prog.u_max)
-    # weak form over Omega = X minus N: box rule plus the disk rule with negative weights
+    qN, qO, PO, S, a, flux_rows = _weak_form_outside(prog, operators, nset, rho_name, rate,
+                                                     disk_nodes, circle_points)
+    const = _objective_with_continuation(prog, operators, nset, rho_name, rate, qN, S, a,
+                                         flux_rows)
+    notes = [f"absorbing set |x - x_e| < {radius:g}, local u = -{gain:g} (x - x_e); "
+             f"objective constant from delta_0 inside N = {const:.4g}"]
+    if multiplier is not None:
+        notes.append(_multiplier_rows(prog, operators, nset, rho_name, float(multiplier), alpha))
+    if budget is not None:
+        ones = qO.integrate(PO)
+        prog.lp.add_rows("ub", "time budget", {rho_name: ones[None, :]},
+                         [float(budget) * problem.initial.mass],
+                         hint=f"time budget {budget:g} too small to reach N")
+    build = time.perf_counter() - t0
+    drop = {f"weak form {rho_name}"}
+    sol = solve(prog.lp, solver=solver, drop=drop)
+    if sol.status not in OK_STATUSES or sol.z is None:
+        raise DensnavError(f"stabilization (absorbing) of {problem.name!r} with "
+                           f"{dictionary.spec} / {solver}: status {sol.status}; likely cause: the "
+                           "multiplier eps or the time budget is too demanding")
+    opt = float(sol.objective)
+    coef = prog.coefficient_arrays(sol.z)
+    rho = coef[rho_name]
+    bar = np.stack([coef[f"{rho_name}.bar{j}"] for j in range(prog.n_inputs)])
+    top = float(np.max(dictionary.eval(prog.grid) @ rho))
+    cdict, rho_b = fold_orthonormal(dictionary, rho)
+    _, bar_b = fold_orthonormal(dictionary, bar)
+    ctrl = StabilizedController(cdict, rho_b, bar_b, prog.u_max, floor * top, nset,
+                                opt + const, problem.to_dict())
+    mats = prog.lp.matrices(drop=drop)
+    n_con = sum(v.shape[0] for k, v in mats.items() if k.startswith("A_") and v is not None)
+    settings = {"kind": "absorbing", "radius": radius, "gain": gain, "multiplier": multiplier,
+                "alpha": alpha, "budget": budget, "circle_points": circle_points,
+                "disk_nodes": disk_nodes, "floor": floor, "dictionary": dictionary.spec,
+                **{k: v for k, v in program_options.items() if np.isscalar(v)}}
+    return StabilizationResult(sol.status, opt + const, ctrl, prog.lp.n_variables, n_con, build,
+                               sol.solve_seconds, coef, provenance(**settings),
+                               prog.notes + notes)
+
+
+def _weak_form_outside(prog: NavigationProgram, operators: GeneratorOperators,
+                       nset: AbsorbingSet, rho_name: str, rate: float, disk_nodes: int,
+                       circle_points: int) -> tuple:
+    """The weak form over Omega = X minus N (box rule plus the disk rule with negative
+    weights) with the flux into N, and ``phi >= 0`` (no mass leaves N). Returns the disk and
+    Omega rules, Psi on Omega's nodes, the circle's points and arc weights, and the flux rows
+    phi(s_l) per block."""
+    problem, dictionary, lp, m = prog.problem, prog.dictionary, prog.lp, prog.n_inputs
     qN = nset.quadrature(disk_nodes)
     qO = Quadrature(np.concatenate([prog.quad.points, qN.points]),
                     np.concatenate([prog.quad.weights, -qN.weights]))
@@ -144,8 +189,7 @@ def synthesize_absorbing(
     d = qO.integrate(PO * problem.initial.pdf(qO.points)[:, None])
     S, a, nu = nset.circle(circle_points)
     PS = dictionary.eval(S)
-    FS = model_fields(operators, S)
-    fn = np.einsum("ljn,ln->lj", FS, nu)  # (L, m+1)
+    fn = np.einsum("ljn,ln->lj", model_fields(operators, S), nu)  # (L, m+1)
     flux_rows = {rho_name: PS * fn[:, :1]}
     for j in range(m):
         flux_rows[f"{rho_name}.bar{j}"] = PS * fn[:, j + 1: j + 2]
@@ -157,7 +201,16 @@ def synthesize_absorbing(
                 hint="(A - lambda) rho = -delta_0 on X minus N, with the flux into N")
     lp.add_rows("ub", "inflow into N", {k: -v for k, v in flux_rows.items()},
                 np.zeros(S.shape[0]), hint="no mass leaves the absorbing set")
-    # objective: int_Omega b rho + sum_l a_l V(s_l) phi_l
+    return qN, qO, PO, S, a, flux_rows
+
+
+def _objective_with_continuation(prog: NavigationProgram, operators: GeneratorOperators,
+                                 nset: AbsorbingSet, rho_name: str, rate: float,
+                                 qN: Quadrature, S: np.ndarray, a: np.ndarray,
+                                 flux_rows: dict[str, np.ndarray]) -> float:
+    """Objective ``int_Omega b rho + sum_l a_l V(s_l) phi_l`` (V the local loop's value);
+    returns the constant of the delta_0 mass that starts inside N."""
+    problem, dictionary, lp = prog.problem, prog.dictionary, prog.lp
     w0 = float(problem.terms[0].weight.derivatives_at_zero()[0])
     for term in problem.terms:
         if abs(float(term.weight.derivatives_at_zero()[0]) - w0) > 1e-12:
@@ -167,60 +220,33 @@ def synthesize_absorbing(
     V = continuation_value(problem, operators, nset, S, rate, w0)
     for k, v in flux_rows.items():
         lp.set_objective(k, (a * V) @ v)
-    # constant: delta_0 mass starting inside N, handled by the local stabiliser
     VN = continuation_value(problem, operators, nset, qN.points, rate, w0)
-    const = float(qN.integrate(problem.initial.pdf(qN.points) * VN))
-    notes = [f"absorbing set |x - x_e| < {radius:g}, local u = -{gain:g} (x - x_e); "
-             f"objective constant from delta_0 inside N = {const:.4g}"]
-    # multiplier on the grid outside N
+    return float(qN.integrate(problem.initial.pdf(qN.points) * VN))
+
+
+def _multiplier_rows(prog: NavigationProgram, operators: GeneratorOperators,
+                     nset: AbsorbingSet, rho_name: str, eps: float, alpha: float) -> str:
+    """Rantzer's condition ``div(rho F) - alpha (x - x_e).(rho F) / |x - x_e|^2 >= eps rho``
+    on the grid outside N; returns the note."""
+    dictionary, m = prog.dictionary, prog.n_inputs
     G = prog.grid[~nset.contains(prog.grid)]
-    if multiplier is not None:
-        y = G - nset.center
-        r2 = np.einsum("ij,ij->i", y, y)
-        PG, GG, FG = dictionary.eval(G), dictionary.grad(G), model_fields(operators, G)
-        divF = model_divergence(operators, G)
-        rows = {}
-        for j in range(m + 1):
-            key = rho_name if j == 0 else f"{rho_name}.bar{j - 1}"
-            div_part = np.einsum("gdn,gn->gd", GG, FG[:, j, :]) + PG * divF[:, j:j + 1]
-            radial = np.einsum("gn,gn->g", y, FG[:, j, :]) / r2
-            blockrow = div_part - alpha * radial[:, None] * PG
-            if j == 0:
-                blockrow = blockrow - float(multiplier) * PG
-            rows[key] = -blockrow
-        lp.add_rows("ub", "multiplier", rows, np.zeros(G.shape[0]),
-                    hint=f"Rantzer multiplier eps = {multiplier:g} too large for the problem")
-        notes.append(f"Rantzer multiplier rho/|x - x_e|^{alpha:g} with eps = {multiplier:g} on "
-                     f"{G.shape[0]} grid points outside N")
-    if budget is not None:
-        ones = qO.integrate(PO)
-        lp.add_rows("ub", "time budget", {rho_name: ones[None, :]},
-                    [float(budget) * problem.initial.mass],
-                    hint=f"time budget {budget:g} too small to reach N")
-    build = time.perf_counter() - t0
-    drop = {f"weak form {rho_name}"}
-    sol = solve(prog.lp, solver=solver, drop=drop)
-    if sol.status not in OK_STATUSES or sol.z is None:
-        raise DensnavError(f"stabilization (absorbing) of {problem.name!r} with "
-                           f"{dictionary.spec} / {solver}: status {sol.status}; likely cause: the "
-                           "multiplier eps or the time budget is too demanding")
-    z, opt, status, secs = sol.z, float(sol.objective), sol.status, sol.solve_seconds
-    coef = prog.coefficient_arrays(z)
-    rho = coef[rho_name]
-    bar = np.stack([coef[f"{rho_name}.bar{j}"] for j in range(m)])
-    top = float(np.max(dictionary.eval(prog.grid) @ rho))
-    cdict, rho_b = fold_orthonormal(dictionary, rho)
-    _, bar_b = fold_orthonormal(dictionary, bar)
-    ctrl = StabilizedController(cdict, rho_b, bar_b, prog.u_max, floor * top, nset,
-                                opt + const, problem.to_dict())
-    mats = lp.matrices(drop=drop)
-    n_con = sum(v.shape[0] for k, v in mats.items() if k.startswith("A_") and v is not None)
-    settings = {"kind": "absorbing", "radius": radius, "gain": gain, "multiplier": multiplier,
-                "alpha": alpha, "budget": budget, "circle_points": circle_points,
-                "disk_nodes": disk_nodes, "floor": floor, "dictionary": dictionary.spec,
-                **{k: v for k, v in program_options.items() if np.isscalar(v)}}
-    return StabilizationResult(status, opt + const, ctrl, lp.n_variables, n_con, build, secs,
-                               coef, provenance(**settings), prog.notes + notes)
+    y = G - nset.center
+    r2 = np.einsum("ij,ij->i", y, y)
+    PG, GG, FG = dictionary.eval(G), dictionary.grad(G), model_fields(operators, G)
+    divF = model_divergence(operators, G)
+    rows = {}
+    for j in range(m + 1):
+        key = rho_name if j == 0 else f"{rho_name}.bar{j - 1}"
+        div_part = np.einsum("gdn,gn->gd", GG, FG[:, j, :]) + PG * divF[:, j:j + 1]
+        radial = np.einsum("gn,gn->g", y, FG[:, j, :]) / r2
+        blockrow = div_part - alpha * radial[:, None] * PG
+        if j == 0:
+            blockrow = blockrow - eps * PG
+        rows[key] = -blockrow
+    prog.lp.add_rows("ub", "multiplier", rows, np.zeros(G.shape[0]),
+                     hint=f"Rantzer multiplier eps = {eps:g} too large for the problem")
+    return (f"Rantzer multiplier rho/|x - x_e|^{alpha:g} with eps = {eps:g} on "
+            f"{G.shape[0]} grid points outside N")
 
 
 # ----------------------------------------------------------------------------- dispatch

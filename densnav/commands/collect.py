@@ -63,7 +63,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("out", help="output dataset (a new .zarr directory)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
-    g = p.add_argument_group("MuJoCo collection")
+    _collection_arguments(p.add_argument_group("MuJoCo collection"))
+    _import_arguments(p.add_argument_group("import your own logs (no MuJoCo needed)"))
+    p.set_defaults(func=run)
+
+
+def _collection_arguments(g: argparse._ArgumentGroup) -> None:
     g.add_argument(
         "--robot",
         default="velocity",
@@ -124,7 +129,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="rollout threads, one MjData each (default: all cores)",
     )
     g.add_argument("--batch", type=int, default=128, help="episodes per rollout batch (128)")
-    i = p.add_argument_group("import your own logs (no MuJoCo needed)")
+
+
+def _import_arguments(i: argparse._ArgumentGroup) -> None:
     src = i.add_mutually_exclusive_group()
     src.add_argument("--from-csv", metavar="FILE", help="import a CSV file with a header row")
     src.add_argument("--from-npz", metavar="FILE", help="import an NPZ file")
@@ -145,7 +152,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="what u_k is: the input applied from t_k on (start_of_hold, default) or "
         "the input held up to t_k (end_of_hold)",
     )
-    p.set_defaults(func=run)
 
 
 def _box(args: argparse.Namespace, robot):

@@ -92,6 +92,63 @@ def _heldout(ds, held: np.ndarray, max_rows: int = 200_000) -> list[dict[str, np
     return out
 
 
+def _fit(args: argparse.Namespace, ds: TrajectoryDataset, dictionary: Any, train: np.ndarray
+         ) -> tuple[Any, str]:
+    """The estimator ``--derivatives`` asks for, fitted on the training episodes (in process or
+    on the ``--scheduler``); and the derivative mode it resolved to."""
+    progress = not (args.quiet or args.json)
+    mode = args.derivatives
+    if mode == "xdot" and not ds.has_xdot:
+        raise DensnavError(
+            f"{args.dataset}: has no data/xdot; use --derivatives backward|forward|central|discrete"
+        )
+    if mode == "auto":
+        mode = "xdot" if ds.has_xdot else pick_difference(ds.attrs)
+    if mode == "discrete":
+        est = DiscreteEDMD(dictionary, ridge=args.ridge, fit_drift=not args.no_drift,
+                           progress=progress)
+        if args.scheduler:
+            raise DensnavError(
+                "--scheduler supports xdot/backward/central derivatives, not discrete"
+            )
+        est.fit_dataset(ds, episodes=train)
+        return est, mode
+    est = GeneratorEDMD(
+        dictionary, ridge=args.ridge, fit_drift=not args.no_drift,
+        derivatives="xdot" if mode == "xdot" else "finite_difference",
+        difference="auto" if mode == "xdot" else mode, progress=progress,
+    )
+    if args.scheduler:
+        fit_dask(est, ds, episodes=train, scheduler=args.scheduler)
+    else:
+        est.fit_dataset(ds, episodes=train)
+    return est, mode
+
+
+def _heldout_report(ds: TrajectoryDataset, held: np.ndarray, mode: str, L: np.ndarray,
+                    dictionary: Any) -> dict[str, Any]:
+    """Held-out one-step dPsi error and multistep state prediction error (empty without
+    held-out episodes)."""
+    heldout: dict[str, Any] = {}
+    if held.any():
+        eps = _heldout(ds, held)
+        X = np.concatenate([e["x"] for e in eps])
+        U = np.concatenate([e["u"] for e in eps])
+        ends = np.cumsum([len(e["x"]) for e in eps])
+        if ds.has_xdot:
+            Xe, Ue, Xde = X, U, np.concatenate([e["xdot"] for e in eps])
+            source = "xdot"
+        else:
+            source = mode if mode in ("backward", "forward", "central") else pick_difference(
+                ds.attrs
+            )
+            Xe, Ue, Xde = finite_differences(X, U, ends, ds.dt, source)
+        heldout["dpsi_relative_error"] = diag.dpsi_error(L, dictionary, Xe, Ue, Xde)
+        heldout["dpsi_reference"] = source
+        heldout["multistep"] = diag.multistep_error(L, dictionary, eps[:50], ds.dt, horizon=10)
+    return heldout
+
+
 def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     """Run the fit described by ``args``; write the model; return the report."""
     out = Path(args.out)
@@ -109,32 +166,7 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
             f"{dictionary.spec} (dimension {dictionary.n_dims})"
         )
     train, held = _split(ds.n_episodes, args.holdout)
-    progress = not (args.quiet or args.json)
-    mode = args.derivatives
-    if mode == "xdot" and not ds.has_xdot:
-        raise DensnavError(
-            f"{args.dataset}: has no data/xdot; use --derivatives backward|forward|central|discrete"
-        )
-    if mode == "auto":
-        mode = "xdot" if ds.has_xdot else pick_difference(ds.attrs)
-    if mode == "discrete":
-        est = DiscreteEDMD(dictionary, ridge=args.ridge, fit_drift=not args.no_drift,
-                           progress=progress)
-        if args.scheduler:
-            raise DensnavError(
-                "--scheduler supports xdot/backward/central derivatives, not discrete"
-            )
-        est.fit_dataset(ds, episodes=train)
-    else:
-        est = GeneratorEDMD(
-            dictionary, ridge=args.ridge, fit_drift=not args.no_drift,
-            derivatives="xdot" if mode == "xdot" else "finite_difference",
-            difference="auto" if mode == "xdot" else mode, progress=progress,
-        )
-        if args.scheduler:
-            fit_dask(est, ds, episodes=train, scheduler=args.scheduler)
-        else:
-            est.fit_dataset(ds, episodes=train)
+    est, mode = _fit(args, ds, dictionary, train)
     fit_seconds = time.perf_counter() - t0
 
     L = est.generators_
@@ -153,23 +185,7 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
         "rank_G": int(est.rank_),
         "seconds_fit": fit_seconds,
     }
-    heldout: dict[str, Any] = {}
-    if held.any():
-        eps = _heldout(ds, held)
-        X = np.concatenate([e["x"] for e in eps])
-        U = np.concatenate([e["u"] for e in eps])
-        ends = np.cumsum([len(e["x"]) for e in eps])
-        if ds.has_xdot:
-            Xe, Ue, Xde = X, U, np.concatenate([e["xdot"] for e in eps])
-            source = "xdot"
-        else:
-            source = mode if mode in ("backward", "forward", "central") else pick_difference(
-                ds.attrs
-            )
-            Xe, Ue, Xde = finite_differences(X, U, ends, ds.dt, source)
-        heldout["dpsi_relative_error"] = diag.dpsi_error(L, dictionary, Xe, Ue, Xde)
-        heldout["dpsi_reference"] = source
-        heldout["multistep"] = diag.multistep_error(L, dictionary, eps[:50], ds.dt, horizon=10)
+    heldout = _heldout_report(ds, held, mode, L, dictionary)
     report["heldout"] = heldout
     report["spectrum"] = diag.spectrum(L)
     analytic = ANALYTIC_FOR_ROBOT.get(ds.robot_name or "")
