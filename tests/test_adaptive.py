@@ -8,12 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav_data.dataset import TrajectoryDataset
 from estimation.adaptive import objective_peaks, refined_points, refined_quadrature
 from estimation.dictionaries import OrthonormalDictionary, dictionary_from_dict
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.rbf import multiresolution_rbf, parse_mrrbf_spec
-from synthesis.concentration import concentrated_dictionary
+from synthesis.concentration import concentrated_dictionary, synthesize_concentrated
 from synthesis.problem import NavigationProblem
+from synthesis.reference import reference_objective
+from synthesis.rollout import monte_carlo_objective
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = ROOT / "synthesis" / "problems" / "suite"
@@ -26,9 +31,6 @@ def _problem(name: str) -> NavigationProblem:
 @pytest.fixture(scope="module")
 def operators():
     """Operators from the shipped MuJoCo dataset (vector fields regressed in legendre:4)."""
-    from densnav_data.dataset import TrajectoryDataset
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
 
     ds = TrajectoryDataset.open(ROOT / "datasets" / "velocity-robot.zarr")
     est = GeneratorEDMD("legendre:4").fit_dataset(ds)
@@ -97,9 +99,6 @@ def test_optimality_ratio_data_driven(name: str, operators) -> None:
     shipped dataset. J_achieved: RK4 Monte Carlo from 500 draws of delta_0 over T = 500
     (the parked mass creeps at |u| ~ 2e-3, so a short horizon with a frozen-state tail would
     overstate J by ~2 %; beyond T = 500 the tail is at most e^{-5} of the parking value)."""
-    from synthesis.concentration import synthesize_concentrated
-    from synthesis.reference import reference_objective
-    from synthesis.rollout import monte_carlo_objective
 
     p = _problem(name)
     res = synthesize_concentrated(p, operators)

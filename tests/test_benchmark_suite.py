@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import cpu_hog
 
 from densnav import benchmark as bs
 from densnav.cli import main
@@ -17,6 +18,7 @@ FAST = dict(n_rollouts=16, n_reference=6, horizon=120.0, control_dt=0.1, quiet=T
 PROBLEMS = ["example2-wide", "disk-probabilistic"]
 BASELINES = ["proportional", "potential-field", "density-feedback", "reference"]
 METHODS = ["densnav-model", *BASELINES]
+DENSE_DICTIONARY = "ortho:rbf:grid=10,width=0.25"
 
 
 def _run() -> bs.SuiteResult:
@@ -27,9 +29,20 @@ def _run() -> bs.SuiteResult:
                           problems={**a.problems, **b.problems}, settings=a.settings)
 
 
+def _dense_run() -> list[dict]:
+    """densnav-model on the RBF dictionary whose LP the dense interior-point path answers
+    after a crossover (the path that used to depend on a time budget)."""
+    settings = bs.SuiteSettings(**FAST, dictionary=DENSE_DICTIONARY)
+    return bs.run_suite(PROBLEMS[:1], ["densnav-model"], settings).rows
+
+
 @pytest.fixture(scope="module")
 def run_twice():
-    return _run(), _run()
+    """The same runs twice, the second under a CPU hog (one busy loop per core)."""
+    first = _run(), _dense_run()
+    with cpu_hog():
+        second = _run(), _dense_run()
+    return first[0], second[0], first[1], second[1]
 
 
 def test_suite_problems_parse_and_have_cards():
@@ -49,8 +62,12 @@ def test_suite_problems_parse_and_have_cards():
 
 
 @pytest.mark.slow
-def test_table_is_reproducible_for_a_fixed_seed(run_twice, tmp_path):
-    a, b = run_twice
+def test_table_is_reproducible_for_a_fixed_seed_under_load(run_twice, tmp_path):
+    """Same seed, same figures but timings, the second run under a CPU hog: no algorithm
+    choice and no sample count depends on elapsed time (docs/solvers.md)."""
+    a, b, dense_a, dense_b = run_twice
+    assert dense_a[0]["status"] == "ok"
+    assert bs.comparable(dense_a) == bs.comparable(dense_b)
     assert [(r["problem"], r["method"]) for r in a.rows] == [
         (PROBLEMS[0], m) for m in METHODS] + [(PROBLEMS[1], m) for m in BASELINES]
     assert all(r["status"] == "ok" for r in a.rows), [r["status"] for r in a.rows]
@@ -73,7 +90,7 @@ def test_table_is_reproducible_for_a_fixed_seed(run_twice, tmp_path):
 
 @pytest.mark.slow
 def test_every_method_starts_from_the_same_samples(run_twice):
-    a, _ = run_twice
+    a = run_twice[0]
     for name, problem in a.problems.items():
         X0 = bs.initial_states(problem, FAST["n_rollouts"], 0)
         starts = [X[:, 0, :] for (p, _m), X in a.trajectories.items() if p == name]
@@ -85,7 +102,7 @@ def test_every_method_starts_from_the_same_samples(run_twice):
 
 @pytest.mark.slow
 def test_ratios_and_safety_figures_are_consistent(run_twice):
-    a, _ = run_twice
+    a = run_twice[0]
     rows = {(r["problem"], r["method"]): r for r in a.rows}
     ref = rows[("example2-wide", "reference")]
     assert ref["optimality_ratio"] == pytest.approx(1.0)

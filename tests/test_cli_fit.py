@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from est_synthetic import write_dataset, zoh_single_integrator
+from helpers import write_dataset, zoh_single_integrator
 
 from densnav.cli import main
 from estimation.model import OperatorModel

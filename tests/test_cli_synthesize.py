@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from densnav.cli import main
-from synthesis import DensityController
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
+from synthesis import DensityController, NavigationProblem
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
 WIDE = PROBLEMS / "example2-wide.toml"
@@ -63,10 +65,6 @@ def test_bad_model_and_problem(tmp_path, capsys):
 
 
 def test_operator_model_file(tmp_path, capsys):
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-    from synthesis import NavigationProblem
-
     box = NavigationProblem.from_toml(WIDE).box
     rng = np.random.default_rng(0)
     X, U = box.sample(rng, 3000), rng.uniform(-1, 1, (3000, 2))

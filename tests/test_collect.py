@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.cli import main
 from densnav.commands.collect import initial_states
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
@@ -204,7 +205,6 @@ def test_shipped_dataset_regenerates():
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        from densnav.cli import main
 
         out = Path(tmp) / "regen.zarr"
         rc = main(

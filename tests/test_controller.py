@@ -15,7 +15,10 @@ import numpy as np
 import pytest
 
 from densnav_data.artifact import read_artifact
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import single_integrator
 from synthesis import DensityController, NavigationProblem, synthesize
 from synthesis.rollout import integrate_rk4, monte_carlo_objective
@@ -123,10 +126,6 @@ def test_probabilistic_obstacle_occupation_within_gamma():
 @pytest.mark.slow
 @pytest.mark.skipif(not DATASET.exists(), reason="shipped dataset missing")
 def test_data_driven_example2_within_2_percent_of_model_based(wide):
-    from densnav_data.dataset import TrajectoryDataset
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-
     p, model_based = wide
     ds = TrajectoryDataset.open(DATASET)
     est = GeneratorEDMD("legendre:2").fit_dataset(ds)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import zarr
 
-from densnav_data.dataset import SCHEMA, DatasetWriter, TrajectoryDataset
+from densnav_data.dataset import CHUNK_ROWS, SCHEMA, DatasetWriter, TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 
@@ -209,7 +209,6 @@ def test_invalid_store(store, how, message):
 
 def test_nan_beyond_the_first_read_chunk_names_its_global_row(tmp_path):
     """Validation reads in CHUNK_ROWS blocks; the reported row is the store's, not the block's."""
-    from densnav_data.dataset import CHUNK_ROWS
 
     T = 1000
     n_ep = CHUNK_ROWS // T + 3  # the last episodes lie in the second validation block

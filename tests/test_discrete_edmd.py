@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from est_synthetic import write_dataset, zoh_single_integrator
+from helpers import write_dataset, zoh_single_integrator
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import analytic_generators, generator_error
@@ -58,7 +59,6 @@ def test_dataset_fit_matches_arrays(tmp_path):
     rng = np.random.default_rng(2)
     X, U, _, ends = zoh_single_integrator(rng, 30, 50, 0.02)
     path = write_dataset(tmp_path / "d.zarr", X, U, None, ends, 0.02, chunk_rows=400)
-    from densnav_data.dataset import TrajectoryDataset
 
     d = make_dictionary("legendre:3", BOX)
     a = DiscreteEDMD(d).fit(X, U, dt=0.02, episode_ends=ends)

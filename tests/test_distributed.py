@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from est_synthetic import write_dataset, zoh_single_integrator
+from helpers import write_dataset, zoh_single_integrator
 
+from densnav.cli import main
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -70,8 +71,6 @@ def test_dask_episode_split_and_errors(cluster, store):
 
 
 def test_cli_fit_with_scheduler(cluster, store, tmp_path, capsys):
-    from densnav.cli import main
-
     out = tmp_path / "m.npz"
     rc = main(["fit", str(store), "--dictionary", "legendre:4", "--out", str(out), "--json",
                "--scheduler", cluster.scheduler_address])

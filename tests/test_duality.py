@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from est_synthetic import uniform_samples
+from helpers import uniform_samples
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box

@@ -7,20 +7,29 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from est_synthetic import uniform_samples, write_dataset, zoh_single_integrator
+from helpers import uniform_samples, write_dataset, zoh_single_integrator
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import (
     analytic_generators,
     coordinate_coefficients,
+    dpsi_error,
     generator_error,
+    multistep_error,
     servo_lag_bias,
+    spectrum,
 )
-from estimation.dictionaries import make_dictionary
+from estimation.dictionaries import (
+    LegendreDictionary,
+    OrthonormalDictionary,
+    ProductDictionary,
+    make_dictionary,
+)
 from estimation.edmd import GeneratorEDMD, IllConditionedWarning, finite_differences
-from estimation.operators import VectorFieldOperators
-from estimation.statistics import accumulate
+from estimation.operators import VectorFieldOperators, double_integrator
+from estimation.statistics import StatisticsAccumulator, accumulate
 
 BOX = Box.cube(2)
 SHIPPED = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"
@@ -96,7 +105,6 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
     """The moment engine (Chebyshev product moments, degree-2d triangle) reproduces the BLAS
     sums for any state/input dimension, on an off-centre box and with rows slightly outside it;
     block_rows smaller than N exercises the blocked accumulation."""
-    from estimation.statistics import StatisticsAccumulator
 
     rng = np.random.default_rng(20 + n + 10 * m)
     lo = rng.uniform(-2.0, 1.0, n)
@@ -115,8 +123,6 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
 
 def test_moment_engine_selected_by_interface():
     """Engine choice goes through the ProductDictionary interface, not the dictionary class."""
-    from estimation.dictionaries import LegendreDictionary, OrthonormalDictionary, ProductDictionary
-    from estimation.statistics import StatisticsAccumulator
 
     class Scaled:  # an unrelated class with product structure: psi = 3 * legendre
         def __init__(self, base):
@@ -188,7 +194,6 @@ def test_shipped_mujoco_dataset_within_actuator_lag_bound():
     """Error vs the single integrator is set by the servo lag (see servo_lag_bias): with qvel
     it is r^S (~1e-17 for tau = 1e-4 s, h = 5 ms, S = 10) above rounding; with backward
     differences the mean velocity lags by delta = r (1 - r^S) / (S (1 - r)) ~ tau / dt."""
-    from densnav_data.dataset import TrajectoryDataset
 
     ds = TrajectoryDataset.open(SHIPPED)
     robot = ds.attrs["robot"]
@@ -348,7 +353,6 @@ def test_analytic_projection_of_single_integrator_is_derivative():
 def test_diagnostics_exact_on_closed_dictionary():
     """Polynomials are closed under d/dx: expm(dt L(u)) propagates Psi exactly, so the
     multi-step state prediction of exact ZOH episodes is exact to rounding."""
-    from estimation.diagnostics import dpsi_error, multistep_error, spectrum
 
     rng = np.random.default_rng(9)
     X, U, Xd, ends = zoh_single_integrator(rng, 12, 30, 0.05)
@@ -364,7 +368,6 @@ def test_diagnostics_exact_on_closed_dictionary():
 
 def test_double_integrator_four_states():
     """The force robot's structure x = (q, v), x' = (v, u): exact data, 4-D dictionary."""
-    from estimation.operators import double_integrator
 
     rng = np.random.default_rng(10)
     box = Box.cube(4)
@@ -384,8 +387,6 @@ def test_double_integrator_four_states():
 
 
 def test_episode_selection_is_validated(tmp_path):
-    from densnav_data.dataset import TrajectoryDataset
-
     rng = np.random.default_rng(13)
     X, U, Xd, ends = zoh_single_integrator(rng, 10, 20, 0.05)
     ds = TrajectoryDataset.open(write_dataset(tmp_path / "d.zarr", X, U, Xd, ends, 0.05))
@@ -401,8 +402,6 @@ def test_episode_selection_is_validated(tmp_path):
 
 
 def test_multistep_needs_a_horizon():
-    from estimation.diagnostics import multistep_error
-
     d = make_dictionary("legendre:2", BOX)
     L = np.zeros((3, d.n_features, d.n_features))
     eps = [{"x": np.zeros((5, 2)), "u": np.zeros((5, 2))}]

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from est_synthetic import uniform_samples
+from helpers import uniform_samples
 
+import estimation
+import estimation.edmd
+import estimation.model
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.dictionaries import make_dictionary
@@ -68,10 +71,6 @@ def test_load_operators(model, tmp_path):
 
 
 def test_package_exports_resolve():
-    import estimation
-    import estimation.edmd
-    import estimation.model
-
     for name in estimation.__all__:
         assert getattr(estimation, name) is not None, name
     assert estimation.GeneratorEDMD is estimation.edmd.GeneratorEDMD

@@ -7,6 +7,8 @@ import mujoco.rollout
 import numpy as np
 import pytest
 
+import sim
+import sim.robots
 from densnav_data.errors import DensnavError
 from sim.robots import FULL_SPEC, load_robot, state_component_slice
 
@@ -167,9 +169,6 @@ def test_velocity_robot_tracks_its_command():
 
 
 def test_package_exports_resolve():
-    import sim
-    import sim.robots
-
     for name in sim.__all__:
         assert getattr(sim, name) is not None, name
     assert sim.load_robot is sim.robots.load_robot

@@ -9,7 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from synthesis.absorbing import StabilizedController
 from synthesis.policies import load_policy, save_policy
 from synthesis.problem import NavigationProblem
@@ -30,10 +33,6 @@ def _problem(stab: dict) -> NavigationProblem:
 
 @pytest.fixture(scope="module")
 def operators():
-    from densnav_data.dataset import TrajectoryDataset
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-
     ds = TrajectoryDataset.open(ROOT / "datasets" / "velocity-robot.zarr")
     return OperatorModel.from_estimator(GeneratorEDMD("legendre:4").fit_dataset(ds)).operators()
 

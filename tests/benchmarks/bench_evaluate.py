@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 
 from sim.batched import BatchedRobot, simulate_closed_loop, simulate_loop_reference  # noqa: E402
 from sim.robots import load_robot  # noqa: E402
+from synthesis.controller import DensityController  # noqa: E402
 
 
 def main() -> None:
@@ -51,7 +52,6 @@ def main() -> None:
 
     name = "u = sat(5 (c - x))"
     if args.controller:
-        from synthesis.controller import DensityController
 
         policy = DensityController.load(args.controller)  # noqa: F811
         name = repr(policy)

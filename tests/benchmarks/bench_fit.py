@@ -42,8 +42,10 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from densnav_data.dataset import DatasetWriter, TrajectoryDataset  # noqa: E402
 from densnav_data.geometry import Box  # noqa: E402
 from estimation.dictionaries import make_dictionary  # noqa: E402
+from estimation.distributed import fit_dask  # noqa: E402
 from estimation.edmd import GeneratorEDMD  # noqa: E402
 
 BOX = Box.cube(2)
@@ -139,8 +141,6 @@ def pykoopman_row(python: str, X, U, Xd, repeat: int):
 
 
 def make_store(path: Path, N: int, episode_rows: int = 1000):
-    from densnav_data.dataset import DatasetWriter
-
     rng = np.random.default_rng(1)
     w = DatasetWriter(path, state_names=["x", "y"], control_names=["ux", "uy"], dt=0.05,
                       attrs={"sampling": "end_of_hold"}, box=BOX, chunk_rows=CHUNK)
@@ -195,8 +195,6 @@ def main() -> None:
                     versus.append((N, r["cpu"] / cf, r["seconds"] / tf, r["peak"] / mf))
             del X, U, Xd
     if not args.no_1e7:
-        from densnav_data.dataset import TrajectoryDataset
-        from estimation.distributed import fit_dask
 
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "big.zarr"

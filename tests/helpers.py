@@ -1,12 +1,18 @@
-"""Synthetic exact data for the estimation tests (helper module, not collected)."""
+"""Helpers shared by the tests (a module, not collected): synthetic exact data for the
+estimation tests, and a CPU hog for the tests of results that must not depend on load."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from densnav_data.dataset import DatasetWriter
+from densnav_data.dataset_writer import DatasetWriter
 from densnav_data.geometry import Box
 
 
@@ -51,3 +57,19 @@ def write_dataset(path: Path, X, U, Xdot, ends, dt: float, box: Box | None = Non
         start = int(e)
     w.close()
     return path
+
+
+@contextlib.contextmanager
+def cpu_hog(processes: int | None = None) -> Iterator[None]:
+    """Busy-loop subprocesses (default one per core) for the duration of the block; they are
+    ended by their own handles when it exits."""
+    count = processes or os.cpu_count() or 2
+    procs = [subprocess.Popen([sys.executable, "-c", "while True:\n    pass"])
+             for _ in range(count)]
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.kill()
+        for proc in procs:
+            proc.wait()
