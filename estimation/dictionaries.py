@@ -186,8 +186,8 @@ class MonomialDictionary(_PolynomialDictionary):
 class OrthonormalDictionary:
     """``Psi~ = T Psi`` with ``T = chol(M)^{-1}``, so that ``int Psi~ Psi~^T = I`` on the box.
 
-    Conditioning decides whether the LP solvers work at all (DESIGN section 5); this wrapper
-    makes any dictionary well conditioned without changing its span.
+    Conditioning decides whether the LP solvers work at all (``docs/estimation.md``); this
+    wrapper makes any dictionary well conditioned without changing its span.
     """
 
     kind = "ortho"

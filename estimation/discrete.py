@@ -13,7 +13,7 @@ exponential; for an excitation independent of x they are projected on the consta
 
 ``generator="first_order"`` takes ``(K_0 - I)/dt, K_j/dt``: its drift carries the O(dt) term
 ``dt/2 sum S_ij L_i L_j`` even when the true drift is zero. That is a *spurious drift*, which
-DESIGN section 5 shows is the dangerous error (the program exploits it). The matrix logarithm
+``docs/estimation.md`` shows is the dangerous error (the program exploits it). The matrix logarithm
 of K_0 does not remove it either (log K_0 / dt = L_0 + dt/2 sum S_ij L_i L_j + O(dt^2)), and
 logm is ill-defined when a noisy K_0 has eigenvalues on the negative axis. The default
 ``"second_order"`` inverts the expansion above by a fixed-point iteration (error O(dt^2)),

@@ -1,7 +1,8 @@
 """Dual Perron-Frobenius generators and the weak-form matrices synthesis consumes.
 
-For rho = c^T Psi and a test function psi_i, with zero normal flux on the boundary,
-``int psi_i (A_{f_j} rho) dx = int (L_{f_j} psi_i) rho dx = (L_j M c)_i`` (DESIGN section 3), so
+For rho = c^T Psi and a test function psi_i, with zero normal flux on the boundary
+(``docs/estimation.md``), ``int psi_i (A_{f_j} rho) dx = int (L_{f_j} psi_i) rho dx =
+(L_j M c)_i``, so
 
 * the weak-form matrix is ``W_j = L_j M`` (what ``GeneratorOperators.weak_form`` returns), and
 * the PF generator in coefficients is ``P_j = M^{-1} L_j M`` (the M-adjoint of L_j): the density
@@ -33,8 +34,8 @@ def pf_generators(generators: np.ndarray, gram: np.ndarray) -> np.ndarray:
 class ProjectedOperators:
     """``GeneratorOperators`` from projected EDMD generators: ``W_j = L_j M``.
 
-    Valid only on the dictionary the generators were estimated on (closure, DESIGN section 3);
-    asking for another dictionary raises :class:`DensnavError`.
+    Valid only on the dictionary the generators were estimated on (closure,
+    ``docs/estimation.md``); asking for another dictionary raises :class:`DensnavError`.
     """
 
     def __init__(self, generators: np.ndarray, dictionary: Dictionary, name: str = "projected"):

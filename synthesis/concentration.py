@@ -175,7 +175,7 @@ def synthesize_concentrated(
     Parameters
     ----------
     problem, operators, solver
-        As for :func:`synthesis.synthesizer`.
+        As for :func:`synthesis.synthesize`.
     dictionary
         Default :func:`concentrated_dictionary` with ``levels``, ``half``,
         ``coarse``.
@@ -187,22 +187,15 @@ def synthesize_concentrated(
         Uniform grid points per axis (None: synth's default); the refined points resolve the
         narrow functions, so a coarse uniform grid suffices.
     floor
-        Relative floor on rho in the recovered feedback. Keep it tiny: the occupancy peaks at
-        ~1e4 x its transit level, and a floor of 1e-3 x max stalls 17 % of the trajectories in
-        transit (measured: J 195 instead of 231 on Example 2 wide); below ~1e-5 noise-level
-        densities steer 1-2 % of the narrow-delta_0 rollouts out of the box.
+        Relative floor on rho in the recovered feedback; tiny, because the occupancy peaks at
+        ~1e4 x its transit level (``docs/stabilization.md``).
     spread
-        Fraction of delta_0's mass added uniformly over the box in the program (0: off). The
-        feedback u = rho_bar / rho is undetermined where the occupancy vanishes; rollouts that
-        start at the thin rim of a narrow delta_0 then wander off (measured: 1.8 % of the
-        narrow Example 2 rollouts stuck at the left face with floor 1e-6). Spread mass defines
-        u everywhere at a cost of order ``spread``; measured, the floor 1e-4 cures it alone.
+        Fraction of delta_0's mass added uniformly over the box in the program (0: off), so
+        that u = rho_bar / rho is defined where the occupancy vanishes.
     capture, capture_gain
         Hold the parked mass: inside the ball of radius = finest width around the program's
-        parking point (argmax of rho), use ``u = sat(-capture_gain (x - x*))``. The weak form
-        cannot resolve velocities of order 1e-3, and with u = rho_bar / rho the parked mass
-        creeps (|u| ~ 2e-3) and loses ~2 % of J over T = 500 (measured: narrow 0.951 without,
-        see the notes). The controller is then a
+        parking point (argmax of rho), use ``u = sat(-capture_gain (x - x*))`` (the weak form
+        cannot resolve the creeping velocities there). The controller is then a
         :class:`synthesis.absorbing.StabilizedController`.
     program_hook
         Optional callable ``hook(program)`` run after assembly (used by the stabilised

@@ -8,7 +8,7 @@ rollouts leave the region the density covers (its tails) and park at the faces; 
 predicts 200.28 and achieves 200.38 +- 0.45 (with RK4 steps of 0.1 / 0.25 s the sharp feedback
 lets 2 % / 5 % of the rollouts escape: 196.9 / 189.0). legendre:8 is the same either way
 (174.33 / 174.6). "zero" is not the default because it makes the narrow-delta_0 suite problems
-infeasible at legendre:6-12 (DESIGN section 5 measured the same).
+infeasible at legendre:6-12 (docs/program.md).
 """
 
 from __future__ import annotations

@@ -89,7 +89,7 @@ def test_non_decaying_weights_are_refused_by_the_lp():
 def test_example2_prediction_and_solvers_agree(wide_result):
     r = wide_result
     assert r.status == "optimal"
-    # DESIGN section 5: legendre / monomial degree 8 predicts J ~ 174.0 (grid-dependent by < 0.3%)
+    # docs/program.md: legendre / monomial degree 8 predicts J ~ 174.3 (grid-dependent by < 0.3%)
     assert r.objective_predicted == pytest.approx(174.0, rel=0.01)
     assert r.n_variables == 3 * 45
     assert r.program.lp.n_constraints == r.n_constraints

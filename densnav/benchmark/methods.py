@@ -76,7 +76,8 @@ def fitted_operators(dataset: str, ctx: BenchContext | None = None,
     wrapped in an :class:`estimation.model.OperatorModel`, whose robust ``"fields"`` operators
     (vector fields regressed in ``dictionary``, weak form by quadrature on the synthesis
     dictionary) feed the program. ``fit_drift=False`` states the known structure of the
-    velocity robot (no drift), as DESIGN section 5 recommends.
+    velocity robot (no drift; a spurious drift is what the program exploits most:
+    ``docs/estimation.md``).
 
     Returns ``(operators, fit_seconds, robot_name)``."""
     key = f"fitted:{dataset}:{dictionary}:{fit_drift}"
