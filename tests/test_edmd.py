@@ -44,7 +44,7 @@ def test_single_integrator_exact(spec, method):
     est = GeneratorEDMD(d, method=method).fit(X, U, U)
     err = generator_error(est.generators_, d, "analytic:single-integrator")
     assert est.generators_.shape == (3, 45, 45)
-    assert est.n_samples_ == 4000 and est.rank_ == 135 and est.method_ == method
+    assert est.n_samples_ == 4000 and est.rank_ == 135
     assert max(err["per_operator"]) <= 1e-8, err
 
 
@@ -115,7 +115,7 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
     acc = StatisticsAccumulator(d, m, method="moments", block_rows=600)
     acc.update(X, U, Xd)
     a, b = acc.statistics, accumulate(d, X, U, Xd, "direct")
-    assert acc.method == "moments" and a.n_samples == b.n_samples == 1500
+    assert a.n_samples == b.n_samples == 1500
     for k in ("G", "H", "Hx", "sum_u", "sum_uu"):
         ref = max(np.abs(getattr(b, k)).max(initial=0.0), 1.0)
         assert np.abs(getattr(a, k) - getattr(b, k)).max(initial=0.0) <= 1e-12 * ref, k
@@ -143,7 +143,9 @@ def test_moment_engine_selected_by_interface():
     scaled = Scaled(base)
     assert isinstance(scaled, ProductDictionary)
     assert not isinstance(OrthonormalDictionary(base), ProductDictionary)
-    assert StatisticsAccumulator(OrthonormalDictionary(base), 2).method == "direct"
+    ortho = OrthonormalDictionary(base)  # no product structure: the moments cannot apply
+    with pytest.raises(DensnavError, match="product-polynomial"):
+        StatisticsAccumulator(ortho, 2, method="moments")
     rng = np.random.default_rng(4)
     X, U = uniform_samples(rng, 800)
     a = accumulate(scaled, X, U, U, "moments")
@@ -243,7 +245,6 @@ def test_bad_rows_in_partial_fit_leave_the_statistics_intact(method, name, value
     d = make_dictionary("legendre:3", BOX)
     X, U = uniform_samples(rng, 400)
     est = GeneratorEDMD(d, method=method).fit(X[:200], U[:200], U[:200])
-    assert est.method_ == method
     before = est.statistics_
     rows = {"x": X[200:].copy(), "u": U[200:].copy(), "xdot": U[200:].copy()}
     good = rows[name][123, 1]
@@ -377,7 +378,6 @@ def test_double_integrator_four_states():
     d = make_dictionary("legendre:3", box)
     est = {m: GeneratorEDMD(d, method=m).fit(X, U, Xdot) for m in ("moments", "direct")}
     for m, e in est.items():
-        assert e.method_ == m
         err = generator_error(e.generators_, d, double_integrator())
         assert err["max"] <= 1e-8, (m, err)
     a, b = est["moments"].statistics_, est["direct"].statistics_
