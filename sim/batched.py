@@ -268,6 +268,22 @@ def auto_substeps(robot, control_dt: float) -> int:
     return resolve_substeps(control_dt, robot.timestep)[0]
 
 
+def physics_steps(robot, control_dt: float, substeps: int | None, timestep: float | None
+                  ) -> tuple[int, float]:
+    """Physics steps per control period and the physics timestep: ``substeps`` if given, else
+    from ``timestep``, else :func:`auto_substeps`."""
+    if substeps is not None:
+        if int(substeps) < 1:
+            raise DensnavError(f"substeps must be >= 1, got {substeps}")
+        dt_phys = control_dt / int(substeps)
+        resolve_substeps(control_dt, dt_phys)
+        return int(substeps), dt_phys
+    if timestep is not None:
+        return resolve_substeps(control_dt, float(timestep))
+    substeps = auto_substeps(robot, control_dt)
+    return substeps, control_dt / substeps
+
+
 def _check_controls(U, R: int, m: int, t: float) -> np.ndarray:
     U = np.asarray(U, dtype=float)
     if U.shape != (R, m):
@@ -328,16 +344,7 @@ def simulate_closed_loop(
     if not (horizon > 0 and math.isfinite(horizon)):
         raise DensnavError(f"horizon must be a positive number, got {horizon}")
     control_dt = float(control_dt)
-    if substeps is not None:
-        if int(substeps) < 1:
-            raise DensnavError(f"substeps must be >= 1, got {substeps}")
-        substeps, dt_phys = int(substeps), control_dt / int(substeps)
-        resolve_substeps(control_dt, dt_phys)
-    elif timestep is not None:
-        substeps, dt_phys = resolve_substeps(control_dt, float(timestep))
-    else:
-        substeps = auto_substeps(robot, control_dt)
-        dt_phys = control_dt / substeps
+    substeps, dt_phys = physics_steps(robot, control_dt, substeps, timestep)
     n_steps = max(1, round(float(horizon) / control_dt))
     R, n, m = X0.shape[0], robot.n_state, robot.n_inputs
 
@@ -399,13 +406,7 @@ def simulate_loop_reference(
     """
     X0 = np.atleast_2d(np.asarray(X0, dtype=float))
     control_dt = float(control_dt)
-    if substeps is not None:
-        substeps, dt_phys = int(substeps), control_dt / int(substeps)
-    elif timestep is not None:
-        substeps, dt_phys = resolve_substeps(control_dt, float(timestep))
-    else:
-        substeps = auto_substeps(robot, control_dt)
-        dt_phys = control_dt / substeps
+    substeps, dt_phys = physics_steps(robot, control_dt, substeps, timestep)
     n_steps = max(1, round(float(horizon) / control_dt))
     model = mujoco.MjModel.from_xml_string(robot.xml) if robot.path is None else (
         mujoco.MjModel.from_xml_path(str(robot.path))

@@ -288,18 +288,25 @@ def _check_prefix(ds: TrajectoryDataset, tmp_path: Path) -> None:
         np.testing.assert_array_equal(getattr(ds, key), getattr(ref, key)[:n])
 
 
-@pytest.mark.slow
-def test_sigkill_leaves_finished_episodes(tmp_path):
-    path = tmp_path / "killed.zarr"
+def _interrupted(path: Path, at_least: int, sig: int, pause: float = 0.0
+                 ) -> subprocess.Popen:
+    """A collection subprocess sent ``sig`` once it committed ``at_least`` episodes."""
     proc = _spawn(path)
     try:
-        _wait_for_episodes(proc, path, at_least=20)
-        time.sleep(0.3)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
+        _wait_for_episodes(proc, path, at_least=at_least)
+        time.sleep(pause)
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_finished_episodes(tmp_path):
+    path = tmp_path / "killed.zarr"
+    proc = _interrupted(path, 20, signal.SIGKILL, pause=0.3)
     assert proc.returncode == -signal.SIGKILL
     ds = TrajectoryDataset.open(path)
     assert ds.status == "writing" and ds.n_episodes >= 20
@@ -309,14 +316,7 @@ def test_sigkill_leaves_finished_episodes(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_stops_after_the_batch(tmp_path):
     path = tmp_path / "interrupted.zarr"
-    proc = _spawn(path)
-    try:
-        _wait_for_episodes(proc, path, at_least=10)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc = _interrupted(path, 10, signal.SIGINT)
     assert proc.returncode == 0, proc.stderr.read().decode()
     ds = TrajectoryDataset.open(path)
     assert ds.status == "interrupted"

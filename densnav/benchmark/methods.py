@@ -169,16 +169,8 @@ def _densnav_concentrated(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Me
     skip = _skip_slow(problem, opts, unsafe=False, higher_order=True)
     if skip:  # (fast with obstacles: disk-hard 9 s, u-trap 19 s)
         return MethodOutcome(status=skip)
-    ops, why = _data_operators(problem, ctx, opts)
-    if ops is None:
-        return MethodOutcome(status=why)
-    t0 = time.perf_counter()
-    try:
-        res = synthesize_concentrated(problem, ops, **opts)
-    except Exception as exc:  # noqa: BLE001 - a failed method is a row, never a crashed suite
-        return MethodOutcome(status=f"failed: {_one_line(exc)}",
-                             solve_seconds=time.perf_counter() - t0)
-    return _stabilized_outcome(res, time.perf_counter() - t0)
+    return _data_driven(problem, ctx, opts,
+                        lambda ops: synthesize_concentrated(problem, ops, **opts))
 
 
 @register_method("densnav-absorbing")
@@ -195,19 +187,29 @@ def _densnav_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Metho
     skip = _skip_slow(problem, opts, unsafe=True, higher_order=False)
     if skip:
         return MethodOutcome(status=skip)
+
+    def run(ops: Any) -> Any:
+        if (problem.stabilization or {}).get("kind") == "absorbing":
+            return stabilize(problem, ops, **opts)
+        return synthesize_absorbing(problem, ops, opts.pop("dictionary", DEFAULT_DICTIONARY),
+                                    **opts)
+
+    return _data_driven(problem, ctx, opts, run, not_applicable="stabilization (absorbing):")
+
+
+def _data_driven(problem: Any, ctx: BenchContext, opts: dict[str, Any], run: Any,
+                 not_applicable: str | None = None) -> MethodOutcome:
+    """``run(operators)`` on the shipped dataset's fitted operators, as a row: a failure is the
+    row's status ("n/a" when its message starts with ``not_applicable``), never a crash."""
     ops, why = _data_operators(problem, ctx, opts)
     if ops is None:
         return MethodOutcome(status=why)
     t0 = time.perf_counter()
     try:
-        if (problem.stabilization or {}).get("kind") == "absorbing":
-            res = stabilize(problem, ops, **opts)
-        else:
-            res = synthesize_absorbing(problem, ops, opts.pop("dictionary", DEFAULT_DICTIONARY),
-                                       **opts)
+        res = run(ops)
     except Exception as exc:  # noqa: BLE001 - a failed method is a row, never a crashed suite
         reason = _one_line(exc)
-        kind = "n/a" if reason.startswith("stabilization (absorbing):") else "failed"
+        kind = "n/a" if not_applicable and reason.startswith(not_applicable) else "failed"
         return MethodOutcome(status=f"{kind}: {reason}", solve_seconds=time.perf_counter() - t0)
     return _stabilized_outcome(res, time.perf_counter() - t0)
 

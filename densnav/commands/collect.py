@@ -51,15 +51,10 @@ def _floats(text: str | None, what: str) -> list[float] | None:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``collect`` parser."""
     p = subparsers.add_parser(
-        "collect",
+        "collect", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         help="collect MuJoCo episodes (or import CSV/NPZ logs) into a zarr trajectory dataset",
-        description=(
-            "Collect open-loop MuJoCo episodes of a planar robot with mujoco.rollout into a "
-            "zarr trajectory dataset, or import your own logs (--from-csv / --from-npz)."
-        ),
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+        description="Collect open-loop MuJoCo episodes of a planar robot with mujoco.rollout "
+        "into a zarr trajectory dataset, or import your own logs (--from-csv / --from-npz).")
     p.add_argument("out", help="output dataset (a new .zarr directory)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
@@ -83,33 +78,17 @@ def _collection_arguments(g: argparse._ArgumentGroup) -> None:
         "default: position for velocity servos, full otherwise",
     )
     g.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
-    g.add_argument(
-        "--steps",
-        type=int,
-        default=200,
-        help="control periods (recorded rows) per episode (default 200)",
-    )
-    g.add_argument(
-        "--control-dt",
-        type=float,
-        default=0.05,
-        help="control period in s, a multiple of the physics timestep (default 0.05; "
-        "built-in robots: timestep 0.005)",
-    )
-    g.add_argument(
-        "--excitation",
-        default="uniform",
-        choices=("uniform", "ou", "zero"),
-        help="uniform: i.i.d. uniform in ctrlrange per period (default); ou: smooth "
-        "Ornstein-Uhlenbeck; zero",
-    )
+    g.add_argument("--steps", type=int, default=200,
+                   help="control periods (recorded rows) per episode (default 200)")
+    g.add_argument("--control-dt", type=float, default=0.05,
+                   help="control period in s, a multiple of the physics timestep (default 0.05; "
+                        "built-in robots: timestep 0.005)")
+    g.add_argument("--excitation", default="uniform", choices=("uniform", "ou", "zero"),
+                   help="uniform: i.i.d. uniform in ctrlrange per period (default); ou: smooth "
+                        "Ornstein-Uhlenbeck; zero")
     g.add_argument("--ou-tau", type=float, default=0.5, help="OU correlation time in s (0.5)")
-    g.add_argument(
-        "--ou-std",
-        type=float,
-        default=0.5,
-        help="OU stationary std as a fraction of the half ctrlrange (0.5)",
-    )
+    g.add_argument("--ou-std", type=float, default=0.5,
+                   help="OU stationary std as a fraction of the half ctrlrange (0.5)")
     g.add_argument(
         "--initial",
         default="uniform",

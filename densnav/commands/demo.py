@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from densnav.commands.options import add_closed_loop_options, command_parser
 from densnav.pipeline import fresh_run_dir, run_pipeline
 
 EPILOG = """\
@@ -22,11 +23,9 @@ examples:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "demo", help="run the whole pipeline on the paper's Example 2 and write a run folder",
-        description=__doc__.splitlines()[0], epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(subparsers, "demo",
+                       "run the whole pipeline on the paper's Example 2 and write a run folder",
+                       __doc__.splitlines()[0], EPILOG)
     p.add_argument("--out", default=None, help="run folder (default: a fresh folder under runs/)")
     p.add_argument("--problem", default=None,
                    help="problem TOML (default synthesis/problems/example2-wide.toml)")
@@ -37,10 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("concentrated", "program"), default="concentrated",
                    help="concentrated (default): the program on RBFs refined on the objective's "
                         "peak (~0.97 of the optimum); program: as printed, legendre:8 (~0.74)")
-    p.add_argument("--rollouts", type=int, default=None, help="Monte-Carlo rollouts")
-    p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
-    p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    add_closed_loop_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 

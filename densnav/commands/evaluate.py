@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from densnav.commands.options import add_closed_loop_options, command_parser
 from densnav.evaluation import REFERENCE_TRANSCRIBED, check_controller_matches, evaluate
 from densnav_data.errors import DensnavError
 from synthesis.baselines import make_baseline
@@ -33,19 +34,14 @@ else 500 rollouts, T = 500 s (tail beyond T bounded and reported) and 0.1 s.
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "evaluate", help="evaluate a controller in MuJoCo closed loop (metrics, rerun, figure)",
-        description=__doc__.splitlines()[0], epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(subparsers, "evaluate",
+                       "evaluate a controller in MuJoCo closed loop (metrics, rerun, figure)",
+                       __doc__.splitlines()[0], EPILOG)
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--controller", required=True,
                    help="controller / stabilised-policy artifact (.npz) or baseline:NAME")
     p.add_argument("--out", required=True, help="run folder to write")
-    p.add_argument("--rollouts", type=int, default=None, help="Monte-Carlo rollouts R")
-    p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
-    p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    add_closed_loop_options(p)
     p.add_argument("--robot", default=None,
                    help="robot name or MJCF path (default: the problem's robot)")
     p.add_argument("--substeps", type=int, default=None,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import shlex
 
+from densnav.commands.options import command_parser
 from densnav.replay import find_recording, launch, summarize, viewer_command
 
 EPILOG = """\
@@ -21,11 +22,9 @@ examples:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "replay", help="open a run's rerun recording (native viewer, --web, or --print)",
-        description=__doc__.splitlines()[0], epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(subparsers, "replay",
+                       "open a run's rerun recording (native viewer, --web, or --print)",
+                       __doc__.splitlines()[0], EPILOG)
     p.add_argument("run", metavar="RUN_DIR", help="run folder (or a .rrd file)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--web", action="store_true", help="serve the web viewer on localhost")
