@@ -6,8 +6,8 @@
 
     problem.toml      the problem (copied)
     model.npz         operator model (generator EDMD fit, artifact kind operator_model)
-    controller.npz    recovered feedback (artifact kind controller)
-    metrics.json      evaluation metrics (keys documented in the file and in evaluation.METRIC_KEYS)
+    controller.npz    recovered feedback (a policy artifact: synthesis.policies.load_policy)
+    metrics.json      evaluation metrics (keys documented in the file and in metrics.METRIC_KEYS)
     recording.rrd     rerun recording with its blueprint (``densnav replay RUN_DIR``)
     figure.png        the paper's Fig. 1 for this controller
     pipeline.json     stage timings, settings and provenance
@@ -21,11 +21,11 @@ import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from densnav.evaluation import evaluate
+from densnav.paths import default_dataset_path, default_problem_path
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
@@ -36,27 +36,6 @@ from synthesis.concentration import synthesize_concentrated
 from synthesis.problem import NavigationProblem
 from synthesis.stabilization import stabilize
 from synthesis.synthesizer import synthesize
-
-DEFAULT_PROBLEM = "example2-wide"
-DEFAULT_DATASET = "datasets/velocity-robot.zarr"
-
-
-def repo_root() -> Path:
-    """The checkout holding ``densnav_data`` (where ``datasets/`` lives)."""
-    return Path(__file__).resolve().parent.parent
-
-
-def default_problem_path(name: str = DEFAULT_PROBLEM) -> Path:
-    """Path of a problem shipped in ``synthesis/problems`` (by name, without ``.toml``)."""
-    path = Path(str(resources.files("synthesis").joinpath("problems", f"{name}.toml")))
-    if not path.is_file():
-        raise DensnavError(f"{path}: shipped problem {name!r} not found")
-    return path
-
-
-def default_dataset_path() -> Path:
-    """The shipped dataset (``datasets/velocity-robot.zarr`` in the checkout)."""
-    return repo_root() / DEFAULT_DATASET
 
 
 def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:

@@ -9,7 +9,7 @@ import pytest
 
 from densnav.cli import main
 from densnav.metrics import read_metrics
-from densnav.pipeline import default_problem_path
+from densnav.paths import default_problem_path
 from densnav.recording_reader import read_recording
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from densnav.evaluation import check_controller_matches, evaluate, reference_count
 from densnav.metrics import METRIC_KEYS, read_metrics, write_metrics
-from densnav.pipeline import default_problem_path
+from densnav.paths import default_problem_path
 from densnav_data.errors import DensnavError
 from synthesis.problem import NavigationProblem
 

@@ -7,7 +7,7 @@ import pytest
 
 from densnav.evaluation import evaluate
 from densnav.figures import closed_loop_figure
-from densnav.pipeline import default_problem_path
+from densnav.paths import default_problem_path
 from densnav_data.errors import DensnavError
 from synthesis.problem import NavigationProblem
 

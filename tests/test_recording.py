@@ -14,7 +14,7 @@ import pytest
 from densnav.display import DisplayFrame
 from densnav.evaluation import evaluate
 from densnav.metrics import read_metrics
-from densnav.pipeline import default_problem_path
+from densnav.paths import default_problem_path
 from densnav.recording import final_scalars, write_recording
 from densnav.recording_reader import decode_image, read_recording
 from densnav_data.errors import DensnavError

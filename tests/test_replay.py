@@ -8,7 +8,7 @@ import pytest
 
 from densnav.cli import main
 from densnav.evaluation import evaluate
-from densnav.pipeline import default_problem_path
+from densnav.paths import default_problem_path
 from densnav.replay import find_recording, summarize, viewer_command
 from densnav_data.errors import DensnavError
 from synthesis.problem import NavigationProblem

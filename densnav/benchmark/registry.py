@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from densnav.pipeline import repo_root
+from densnav.paths import repo_root
 
 SUITE_DIR = repo_root() / "synthesis" / "problems" / "suite"
 DEFAULT_DATASET = repo_root() / "datasets" / "velocity-robot.zarr"
