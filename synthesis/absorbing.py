@@ -20,6 +20,7 @@ import numpy as np
 from densnav_data.artifact import write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Ball
+from densnav_data.jsonable import jsonable
 from densnav_data.provenance import provenance as make_provenance
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from estimation.operators import GeneratorOperators
@@ -133,8 +134,9 @@ def save_stabilized(policy: Any, path: str | Path, overwrite: bool = True) -> Pa
     ``"stabilized_controller"``; :func:`synthesis.policies.load_policy` reads it back."""
     header = {"policy": policy.to_dict(),
               "provenance": getattr(policy, "provenance", None) or make_provenance()}
-    return write_artifact(path, STABILIZED_KIND, header, {"marker": np.zeros(1)},
-                          overwrite=overwrite)
+    # a policy without a prediction keeps it as "nan" (float() reads it back)
+    return write_artifact(path, STABILIZED_KIND, jsonable(header, "string"),
+                          {"marker": np.zeros(1)}, overwrite=overwrite)
 
 
 # ----------------------------------------------------------------------------- controller
