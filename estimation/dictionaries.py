@@ -117,9 +117,13 @@ class _PolynomialDictionary:
         """
         raise NotImplementedError
 
+    def univariate_values(self, X: np.ndarray) -> np.ndarray:
+        """The 1-D factor values of :meth:`univariate_tables` alone (what ``eval`` needs)."""
+        return self.univariate_tables(X)[0]
+
     def eval(self, X: np.ndarray) -> np.ndarray:
         X = as_rows(X, self.n_dims, self.spec)
-        V, _ = self.univariate_tables(X)
+        V = self.univariate_values(X)
         out = np.ones((X.shape[0], self.n_features))
         for k in range(self.n_dims):
             out *= V[:, k, self.indices[:, k]]
@@ -148,6 +152,19 @@ class LegendreDictionary(_PolynomialDictionary):
     """
 
     kind = "legendre"
+
+    def univariate_values(self, X: np.ndarray) -> np.ndarray:
+        lo, w = self.box.lo_array, self.box.widths
+        S = 2.0 * (X - lo) / w - 1.0
+        N, n = X.shape
+        d = self.degree
+        P = np.empty((N, n, d + 1))
+        P[..., 0] = 1.0
+        if d >= 1:
+            P[..., 1] = S
+        for a in range(1, d):
+            P[..., a + 1] = ((2 * a + 1) * S * P[..., a] - a * P[..., a - 1]) / (a + 1)
+        return P * np.sqrt((2 * np.arange(d + 1) + 1)[None, :] / w[:, None])
 
     def univariate_tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lo, w = self.box.lo_array, self.box.widths

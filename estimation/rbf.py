@@ -86,19 +86,27 @@ class RBFDictionary:
             "label": self.spec,
         }
 
-    def _gauss(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        diff = X[:, None, :] - self.centers[None, :, :]  # (N, K, n)
-        r2 = np.einsum("nkj,nkj->nk", diff, diff)
-        return np.exp(-0.5 * r2 / self.widths**2), diff
+    def _gauss(self, X: np.ndarray) -> np.ndarray:
+        """exp(-|x - c|^2 / (2 w^2)), (N, K). In 1-D and 2-D the squared distance is summed
+        coordinate by coordinate (no (N, K, n) temporary; the same sums as einsum's, to the
+        bit), else by einsum."""
+        if X.shape[1] > 2:
+            diff = X[:, None, :] - self.centers[None, :, :]
+            return np.exp(-0.5 * np.einsum("nkj,nkj->nk", diff, diff) / self.widths**2)
+        r2 = (X[:, 0, None] - self.centers[None, :, 0]) ** 2
+        if X.shape[1] == 2:
+            r2 += (X[:, 1, None] - self.centers[None, :, 1]) ** 2
+        return np.exp(-0.5 * r2 / self.widths**2)
 
     def eval(self, X: np.ndarray) -> np.ndarray:
         X = as_rows(X, self.n_dims, self.spec)
-        G, _ = self._gauss(X)
+        G = self._gauss(X)
         return np.hstack([np.ones((X.shape[0], 1)), G]) if self.constant else G
 
     def grad(self, X: np.ndarray) -> np.ndarray:
         X = as_rows(X, self.n_dims, self.spec)
-        G, diff = self._gauss(X)
+        G = self._gauss(X)
+        diff = X[:, None, :] - self.centers[None, :, :]  # (N, K, n)
         dG = -(G / self.widths**2)[:, :, None] * diff
         if self.constant:
             dG = np.concatenate([np.zeros((X.shape[0], 1, self.n_dims)), dG], axis=1)
