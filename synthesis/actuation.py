@@ -94,7 +94,7 @@ def saturate(U: np.ndarray, u_max: np.ndarray | float) -> np.ndarray:
 
     The one saturation of every densnav policy (a law undefined at a point commands nothing).
     """
-    return np.clip(np.nan_to_num(U, nan=0.0, posinf=np.inf, neginf=-np.inf), -u_max, u_max)
+    return np.nan_to_num(np.clip(U, -u_max, u_max), copy=False, nan=0.0)
 
 
 def analytic_operators(problem: Any) -> VectorFieldOperators:

@@ -37,7 +37,6 @@ from densnav_data.geometry import Shape, as_rows
 from synthesis.actuation import RobotKind, saturate
 from synthesis.actuation import robot_kind as robot_kind_of
 from synthesis.problem import NavigationProblem
-from synthesis.regions import Region
 
 WeightFn = Callable[[float], np.ndarray]
 
@@ -281,20 +280,9 @@ def _attr(obj: Any, *names: str) -> Any:
     return None
 
 
-def obstacles_from_region(region: Region, n_pos: int) -> list[Obstacle]:
-    """The position-space obstacle of one unsafe region (its shape in the first n_pos
-    coordinates)."""
-    return [region.shape.leading(n_pos)]
-
-
 def obstacles_from_problem(problem: NavigationProblem) -> list[Obstacle]:
     """The unsafe regions of ``problem`` as position-space obstacles."""
     return [region.shape.leading(problem.n_positions) for region in problem.unsafe]
-
-
-def position_dims(problem: NavigationProblem) -> int:
-    """Number of position coordinates: n for a velocity robot, n/2 for the force robot."""
-    return problem.n_positions
 
 
 def targets_from_problem(problem: Any, grid: int = 201) -> np.ndarray:
@@ -302,7 +290,7 @@ def targets_from_problem(problem: Any, grid: int = 201) -> np.ndarray:
     basis states one, else the maximiser of the basis over a ``grid`` tensor grid of the
     position domain (velocities 0 for the force robot). Duplicates (several terms on one basis
     location, e.g. a weight written as a sum of terms) are merged."""
-    n_pos = position_dims(problem)
+    n_pos = problem.n_positions
     out: list[np.ndarray] = []
     for term in problem.terms:
         basis = _attr(term, "basis")
