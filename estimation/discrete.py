@@ -13,7 +13,7 @@ exponential; for an excitation independent of x they are projected on the consta
 
 ``generator="first_order"`` takes ``(K_0 - I)/dt, K_j/dt``: its drift carries the O(dt) term
 ``dt/2 sum S_ij L_i L_j`` even when the true drift is zero. That is a *spurious drift*, which
-DESIGN section 5 shows is the dangerous error (the program exploits it). The matrix logarithm
+``docs/estimation.md`` shows is the dangerous error (the program exploits it). The matrix logarithm
 of K_0 does not remove it either (log K_0 / dt = L_0 + dt/2 sum S_ij L_i L_j + O(dt^2)), and
 logm is ill-defined when a noisy K_0 has eigenvalues on the negative axis. The default
 ``"second_order"`` inverts the expansion above by a fixed-point iteration (error O(dt^2)),
@@ -22,10 +22,9 @@ using the empirical input moments kept in the statistics.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import coordinate_coefficients
@@ -39,9 +38,6 @@ from estimation.edmd import (
     solve_generators,
 )
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
-
-if TYPE_CHECKING:
-    from densnav_data.dataset import TrajectoryDataset
 
 __all__ = ["GENERATOR_METHODS", "DiscreteEDMD", "generators_from_koopman", "transition_pairs"]
 

@@ -8,7 +8,7 @@ rollouts leave the region the density covers (its tails) and park at the faces; 
 predicts 200.28 and achieves 200.38 +- 0.45 (with RK4 steps of 0.1 / 0.25 s the sharp feedback
 lets 2 % / 5 % of the rollouts escape: 196.9 / 189.0). legendre:8 is the same either way
 (174.33 / 174.6). "zero" is not the default because it makes the narrow-delta_0 suite problems
-infeasible at legendre:6-12 (DESIGN section 5 measured the same).
+infeasible at legendre:6-12 (docs/program.md).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def test_zero_face_flux_makes_legendre13_prediction_hold() -> None:
     r = synthesize(p, single_integrator(), "legendre:13", boundary_flux="zero")
     X0 = p.initial.sample(np.random.default_rng(0), 500)
     mc = monte_carlo_objective(p, r.controller, X0, dt=0.05, horizon=500.0)
-    assert mc.finite and mc.max_abs_u <= p.u_max
+    assert mc.finite and mc.max_abs_u <= p.u_max.min()
     assert abs(r.objective_predicted - mc.mean) <= 0.03 * mc.mean + 2 * mc.stderr, (
         r.objective_predicted, mc.mean, mc.stderr)
     # and it is a better controller than the default face condition's (182 measured)

@@ -14,9 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.cli import main
+from densnav.commands.collect import initial_states
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from estimation.quadrature import box_quadrature
 from sim.collect import collect, prepare_batch
 from sim.excitation import Excitation, InitialStates, episode_rngs, gaussian_pdf
 from sim.robots import load_robot
@@ -173,16 +176,12 @@ def test_robot_without_ctrlrange_cannot_be_excited(tmp_path):
 
 def test_initial_states_from_a_problem_file(tmp_path):
     """``problem:PATH`` samples the problem's delta_0 (example2-wide: bump centred (0.5, 0.5))."""
-    from sim.excitation import parse_initial
-
     toml = REPO / "synthesis" / "problems" / "example2-wide.toml"
-    init = parse_initial(f"problem:{toml}", Box.cube(2))
+    init = initial_states(f"problem:{toml}", Box.cube(2))
     assert init.to_dict()["kind"] == "problem"
     X = np.array([init.sample(r) for r in episode_rngs(1, 1000)])
     assert np.all(Box.cube(2).contains(X))
     # exact mean and std of delta_0 restricted to the box, by Gauss-Legendre quadrature
-    from estimation.quadrature import box_quadrature
-
     q = box_quadrature(Box.cube(2), 40)
     w = q.weights * init.pdf(q.points)
     mean = (w[:, None] * q.points).sum(axis=0) / w.sum()
@@ -206,7 +205,6 @@ def test_shipped_dataset_regenerates():
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        from densnav_data.cli import main
 
         out = Path(tmp) / "regen.zarr"
         rc = main(
@@ -290,18 +288,25 @@ def _check_prefix(ds: TrajectoryDataset, tmp_path: Path) -> None:
         np.testing.assert_array_equal(getattr(ds, key), getattr(ref, key)[:n])
 
 
-@pytest.mark.slow
-def test_sigkill_leaves_finished_episodes(tmp_path):
-    path = tmp_path / "killed.zarr"
+def _interrupted(path: Path, at_least: int, sig: int, pause: float = 0.0
+                 ) -> subprocess.Popen:
+    """A collection subprocess sent ``sig`` once it committed ``at_least`` episodes."""
     proc = _spawn(path)
     try:
-        _wait_for_episodes(proc, path, at_least=20)
-        time.sleep(0.3)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
+        _wait_for_episodes(proc, path, at_least=at_least)
+        time.sleep(pause)
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_finished_episodes(tmp_path):
+    path = tmp_path / "killed.zarr"
+    proc = _interrupted(path, 20, signal.SIGKILL, pause=0.3)
     assert proc.returncode == -signal.SIGKILL
     ds = TrajectoryDataset.open(path)
     assert ds.status == "writing" and ds.n_episodes >= 20
@@ -311,14 +316,7 @@ def test_sigkill_leaves_finished_episodes(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_stops_after_the_batch(tmp_path):
     path = tmp_path / "interrupted.zarr"
-    proc = _spawn(path)
-    try:
-        _wait_for_episodes(proc, path, at_least=10)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc = _interrupted(path, 10, signal.SIGINT)
     assert proc.returncode == 0, proc.stderr.read().decode()
     ds = TrajectoryDataset.open(path)
     assert ds.status == "interrupted"

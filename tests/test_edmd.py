@@ -7,20 +7,29 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from est_synthetic import uniform_samples, write_dataset, zoh_single_integrator
+from helpers import uniform_samples, write_dataset, zoh_single_integrator
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import (
     analytic_generators,
     coordinate_coefficients,
+    dpsi_error,
     generator_error,
+    multistep_error,
     servo_lag_bias,
+    spectrum,
 )
-from estimation.dictionaries import make_dictionary
+from estimation.dictionaries import (
+    LegendreDictionary,
+    OrthonormalDictionary,
+    ProductDictionary,
+    make_dictionary,
+)
 from estimation.edmd import GeneratorEDMD, IllConditionedWarning, finite_differences
-from estimation.operators import VectorFieldOperators
-from estimation.statistics import accumulate
+from estimation.operators import VectorFieldOperators, double_integrator
+from estimation.statistics import StatisticsAccumulator, accumulate
 
 BOX = Box.cube(2)
 SHIPPED = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"
@@ -35,7 +44,7 @@ def test_single_integrator_exact(spec, method):
     est = GeneratorEDMD(d, method=method).fit(X, U, U)
     err = generator_error(est.generators_, d, "analytic:single-integrator")
     assert est.generators_.shape == (3, 45, 45)
-    assert est.n_samples_ == 4000 and est.rank_ == 135 and est.method_ == method
+    assert est.n_samples_ == 4000 and est.rank_ == 135
     assert max(err["per_operator"]) <= 1e-8, err
 
 
@@ -96,7 +105,6 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
     """The moment engine (Chebyshev product moments, degree-2d triangle) reproduces the BLAS
     sums for any state/input dimension, on an off-centre box and with rows slightly outside it;
     block_rows smaller than N exercises the blocked accumulation."""
-    from estimation.statistics import StatisticsAccumulator
 
     rng = np.random.default_rng(20 + n + 10 * m)
     lo = rng.uniform(-2.0, 1.0, n)
@@ -107,7 +115,7 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
     acc = StatisticsAccumulator(d, m, method="moments", block_rows=600)
     acc.update(X, U, Xd)
     a, b = acc.statistics, accumulate(d, X, U, Xd, "direct")
-    assert acc.method == "moments" and a.n_samples == b.n_samples == 1500
+    assert a.n_samples == b.n_samples == 1500
     for k in ("G", "H", "Hx", "sum_u", "sum_uu"):
         ref = max(np.abs(getattr(b, k)).max(initial=0.0), 1.0)
         assert np.abs(getattr(a, k) - getattr(b, k)).max(initial=0.0) <= 1e-12 * ref, k
@@ -115,8 +123,6 @@ def test_moment_engine_equals_direct_any_shape(n, m, kind):
 
 def test_moment_engine_selected_by_interface():
     """Engine choice goes through the ProductDictionary interface, not the dictionary class."""
-    from estimation.dictionaries import LegendreDictionary, OrthonormalDictionary, ProductDictionary
-    from estimation.statistics import StatisticsAccumulator
 
     class Scaled:  # an unrelated class with product structure: psi = 3 * legendre
         def __init__(self, base):
@@ -137,7 +143,9 @@ def test_moment_engine_selected_by_interface():
     scaled = Scaled(base)
     assert isinstance(scaled, ProductDictionary)
     assert not isinstance(OrthonormalDictionary(base), ProductDictionary)
-    assert StatisticsAccumulator(OrthonormalDictionary(base), 2).method == "direct"
+    ortho = OrthonormalDictionary(base)  # no product structure: the moments cannot apply
+    with pytest.raises(DensnavError, match="product-polynomial"):
+        StatisticsAccumulator(ortho, 2, method="moments")
     rng = np.random.default_rng(4)
     X, U = uniform_samples(rng, 800)
     a = accumulate(scaled, X, U, U, "moments")
@@ -188,7 +196,6 @@ def test_shipped_mujoco_dataset_within_actuator_lag_bound():
     """Error vs the single integrator is set by the servo lag (see servo_lag_bias): with qvel
     it is r^S (~1e-17 for tau = 1e-4 s, h = 5 ms, S = 10) above rounding; with backward
     differences the mean velocity lags by delta = r (1 - r^S) / (S (1 - r)) ~ tau / dt."""
-    from densnav_data.dataset import TrajectoryDataset
 
     ds = TrajectoryDataset.open(SHIPPED)
     robot = ds.attrs["robot"]
@@ -238,7 +245,6 @@ def test_bad_rows_in_partial_fit_leave_the_statistics_intact(method, name, value
     d = make_dictionary("legendre:3", BOX)
     X, U = uniform_samples(rng, 400)
     est = GeneratorEDMD(d, method=method).fit(X[:200], U[:200], U[:200])
-    assert est.method_ == method
     before = est.statistics_
     rows = {"x": X[200:].copy(), "u": U[200:].copy(), "xdot": U[200:].copy()}
     good = rows[name][123, 1]
@@ -348,7 +354,6 @@ def test_analytic_projection_of_single_integrator_is_derivative():
 def test_diagnostics_exact_on_closed_dictionary():
     """Polynomials are closed under d/dx: expm(dt L(u)) propagates Psi exactly, so the
     multi-step state prediction of exact ZOH episodes is exact to rounding."""
-    from estimation.diagnostics import dpsi_error, multistep_error, spectrum
 
     rng = np.random.default_rng(9)
     X, U, Xd, ends = zoh_single_integrator(rng, 12, 30, 0.05)
@@ -364,7 +369,6 @@ def test_diagnostics_exact_on_closed_dictionary():
 
 def test_double_integrator_four_states():
     """The force robot's structure x = (q, v), x' = (v, u): exact data, 4-D dictionary."""
-    from estimation.operators import double_integrator
 
     rng = np.random.default_rng(10)
     box = Box.cube(4)
@@ -374,7 +378,6 @@ def test_double_integrator_four_states():
     d = make_dictionary("legendre:3", box)
     est = {m: GeneratorEDMD(d, method=m).fit(X, U, Xdot) for m in ("moments", "direct")}
     for m, e in est.items():
-        assert e.method_ == m
         err = generator_error(e.generators_, d, double_integrator())
         assert err["max"] <= 1e-8, (m, err)
     a, b = est["moments"].statistics_, est["direct"].statistics_
@@ -384,8 +387,6 @@ def test_double_integrator_four_states():
 
 
 def test_episode_selection_is_validated(tmp_path):
-    from densnav_data.dataset import TrajectoryDataset
-
     rng = np.random.default_rng(13)
     X, U, Xd, ends = zoh_single_integrator(rng, 10, 20, 0.05)
     ds = TrajectoryDataset.open(write_dataset(tmp_path / "d.zarr", X, U, Xd, ends, 0.05))
@@ -401,8 +402,6 @@ def test_episode_selection_is_validated(tmp_path):
 
 
 def test_multistep_needs_a_horizon():
-    from estimation.diagnostics import multistep_error
-
     d = make_dictionary("legendre:2", BOX)
     L = np.zeros((3, d.n_features, d.n_features))
     eps = [{"x": np.zeros((5, 2)), "u": np.zeros((5, 2))}]

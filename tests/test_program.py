@@ -8,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import synthesis.synthesizer as synthesize_mod
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.dictionaries import make_dictionary
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import double_integrator, single_integrator
 from synthesis import NavigationProblem, synthesize
 from synthesis.program import build_program
@@ -86,7 +89,7 @@ def test_non_decaying_weights_are_refused_by_the_lp():
 def test_example2_prediction_and_solvers_agree(wide_result):
     r = wide_result
     assert r.status == "optimal"
-    # DESIGN section 5: legendre / monomial degree 8 predicts J ~ 174.0 (grid-dependent by < 0.3%)
+    # docs/program.md: legendre / monomial degree 8 predicts J ~ 174.3 (grid-dependent by < 0.3%)
     assert r.objective_predicted == pytest.approx(174.0, rel=0.01)
     assert r.n_variables == 3 * 45
     assert r.program.lp.n_constraints == r.n_constraints
@@ -153,12 +156,10 @@ def test_infeasible_programs_name_the_culprit():
 
 
 def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
-    import synthesis.solve as solve_mod
-
     def no_search(*args, **kwargs):
         raise AssertionError("diagnose=False must skip the culprit search")
 
-    monkeypatch.setattr(solve_mod, "_diagnose", no_search)
+    monkeypatch.setattr(synthesize_mod, "_diagnose", no_search)
     d = wide_dict()
     d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 1e-4,
                     "name": "wall"}]
@@ -180,9 +181,6 @@ def test_models_and_dictionaries_that_do_not_fit():
 
 
 def test_projected_model_only_fits_its_own_dictionary():
-    from estimation.edmd import GeneratorEDMD
-    from estimation.model import OperatorModel
-
     p = NavigationProblem.from_toml(WIDE)
     rng = np.random.default_rng(0)
     X = p.box.sample(rng, 4000)

@@ -1,0 +1,330 @@
+"""rerun recording of an evaluation: ``recording.rrd`` with its blueprint stored in it.
+
+Everything is written to a file (``RecordingStream.save``); nothing is spawned or connected, so
+tests and CI make no network attempt (``CI=1`` also keeps rerun's analytics off).
+
+Display frame. rerun's 2-D view has its y axis pointing down and places an image's pixel
+(col, row) at ``[col, col + 1] x [row, row + 1]``. All 2-D content is logged in the pixel frame of
+the density images, ``px = (x1 - lo1) / h1``, ``py = (hi2 - x2) / h2`` with ``h = width / P``
+(P pixels per axis), so the images and the overlays line up without relying on transforms and
+the state's second coordinate points up on screen. :class:`DisplayFrame` converts both ways; the
+mapping is also stored as the recording property ``display_frame``.
+
+Entities (timeline ``sim_time``, a duration in seconds):
+
+``/domain/objective_density``  DepthImage of m(x, t) on the P x P grid, per frame (viridis)
+``/domain/vector_field``       Arrows2D of the closed-loop field u(x, t) (per frame)
+
+For n > 2 (force robot) everything is drawn in the plane of the first two coordinates, with the
+other coordinates at the equilibrium for the fields (m, u, rho) and projected for the rollouts.
+``/domain/unsafe/<name>``      LineStrips2D outline of every unsafe set (static)
+``/domain/boundary``           LineStrips2D of the domain (static)
+``/domain/equilibrium``        Points2D target equilibrium (static)
+``/domain/objective_peaks``    Points2D centres of the objective's bases, if any (static)
+``/domain/rollouts/robots``    Points2D of the shown rollouts, per frame
+``/domain/rollouts/trails``    LineStrips2D of each shown rollout's recent path, per frame
+``/domain/rollouts/paths``     LineStrips2D of the full decimated paths (static)
+``/domain/center_trajectory``  LineStrips2D of the rollout from the centre of delta_0 (static)
+``/occupancy/empirical``       DepthImage: histogram of all rollouts over [0, T] (eq. 9 measure)
+``/occupancy/transported``     DepthImage: histogram of the rollouts at each frame (P_t delta_0)
+``/occupancy/controller``      DepthImage: the controller's rho, when it exposes one (static)
+``/metrics/series/<name>``     Scalars over sim_time (running objective, fractions, |u|)
+``/metrics/final/<key>``       Scalars at sim_time = T, equal to metrics.json
+``/summary``                   TextDocument with the metrics table (static)
+
+Recording properties: ``problem``, ``controller``, ``dataset``, ``evaluation``,
+``display_frame`` (JSON strings).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from densnav.display import DisplayFrame, plane_lift
+from densnav.metrics import format_metrics_table
+from densnav_data.errors import DensnavError
+
+APPLICATION_ID = "densnav"
+TIMELINE = "sim_time"
+
+__all__ = ["APPLICATION_ID", "TIMELINE", "final_scalars", "write_recording"]
+
+
+def _controller_rho(policy, X: np.ndarray) -> np.ndarray | None:
+    """The controller's occupancy density rho at X, if it exposes one (``densities(X)[0]``)."""
+    fn = getattr(policy, "densities", None)
+    if not callable(fn):
+        return None
+    try:
+        v = np.asarray(fn(X)[0], dtype=float).reshape(-1)
+    except (DensnavError, ValueError, TypeError, IndexError):
+        return None
+    if v.shape[0] != X.shape[0] or not np.all(np.isfinite(v)):
+        return None
+    return v
+
+
+def _properties(result, extra: dict[str, Any] | None) -> dict[str, dict[str, str]]:
+    problem, policy = result.problem, result.policy
+    ctrl: dict[str, Any] = {"type": type(policy).__name__}
+    for attr in ("objective_predicted", "dictionary_spec", "solver", "status"):
+        v = getattr(policy, attr, None)
+        if isinstance(v, (int, float, str)):
+            ctrl[attr] = v
+    prov = getattr(policy, "provenance", None)
+    if isinstance(prov, dict):
+        ctrl["provenance"] = prov
+    props = {
+        "problem": {"name": str(problem.name),
+                    "spec_json": json.dumps(problem.to_dict(), sort_keys=True, default=str)},
+        "controller": {"summary_json": json.dumps(ctrl, sort_keys=True, default=str)},
+        "evaluation": {"provenance_json": json.dumps(result.provenance, sort_keys=True,
+                                                     default=str)},
+    }
+    extra = dict(extra or {})
+    props["dataset"] = {"summary_json": json.dumps(extra.pop("dataset", None), sort_keys=True,
+                                                   default=str)}
+    for key, value in extra.items():
+        props[key] = {"json": json.dumps(value, sort_keys=True, default=str)}
+    return props
+
+
+def _blueprint(rrb: Any) -> Any:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(
+                origin="/domain", name="domain: m(x,t), vector field, rollouts",
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/metrics/series", name="metrics over time"),
+                rrb.Spatial2DView(
+                    origin="/", name="occupancy density rho",
+                    contents=["/occupancy/**", "/domain/unsafe/**", "/domain/equilibrium",
+                              "/domain/boundary"],
+                ),
+                rrb.TextDocumentView(origin="/summary", name="metrics"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
+@dataclass
+class _Scene:
+    """What every part of the recording draws from: the evaluation in the display frame."""
+
+    result: Any
+    frame: DisplayFrame
+    lift: Any
+    X: np.ndarray  # (R, K, 2) rollouts in the (x1, x2) plane
+    show: np.ndarray  # the drawn rollouts
+    fidx: np.ndarray  # the animation frames' sample indices
+
+    @property
+    def problem(self) -> Any:
+        return self.result.problem
+
+
+def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
+    """Static: the domain, unsafe sets, equilibrium, objective peaks, the paths."""
+    problem, frame = sc.problem, sc.frame
+    rec.log("domain/boundary", rr.LineStrips2D([frame.to_display(problem.box.outline())],
+                                                colors=[200, 200, 200]), static=True)
+    for region in problem.unsafe:
+        name = rr.escape_entity_path_part(str(region.name))
+        rec.log(f"domain/unsafe/{name}",
+                rr.LineStrips2D([frame.to_display(region.shape.outline())], colors=[230, 40, 40],
+                                radii=0.6, labels=[f"{region.name} (gamma {region.gamma:g})"]),
+                static=True)
+    eq = np.asarray(problem.equilibrium, float)
+    rec.log("domain/equilibrium", rr.Points2D(frame.to_display(eq[None, :2]), radii=1.5,
+                                               colors=[255, 255, 255], labels=["equilibrium"]),
+            static=True)
+    peaks = [np.asarray(tm.basis.center, float)[:2] for tm in problem.terms
+             if getattr(tm.basis, "center", None) is not None]
+    if peaks:
+        rec.log("domain/objective_peaks", rr.Points2D(frame.to_display(np.array(peaks)),
+                                                       radii=1.5, colors=[255, 200, 0],
+                                                       labels=["objective peak"] * len(peaks)),
+                static=True)
+    if sc.result.center_rollout is not None:
+        rec.log("domain/center_trajectory",
+                rr.LineStrips2D([frame.to_display(sc.result.center_rollout[:, :2])],
+                                colors=[255, 255, 255],
+                                radii=0.5, labels=["from the centre of delta_0"]), static=True)
+    paths = frame.to_display(sc.show[:, sc.fidx])
+    rec.log("domain/rollouts/paths", rr.LineStrips2D(list(paths), colors=[120, 180, 255, 90],
+                                                    radii=0.2), static=True)
+
+
+def _log_occupancy(rr: Any, rec: Any, sc: _Scene) -> None:
+    """Static: the empirical occupancy of all rollouts over [0, T] and the controller's rho."""
+    frame, X = sc.frame, sc.X
+    R, K, _ = X.shape
+    mass = float(sc.problem.initial.mass)
+    cell_area = float(np.prod(frame.h))
+    occ = frame.histogram(X.reshape(-1, 2), np.repeat(
+        np.r_[0.5, np.ones(K - 2), 0.5][None] * sc.result.rollouts.control_dt, R,
+        axis=0).reshape(-1))
+    occ *= mass / (R * cell_area)
+    rec.log("occupancy/empirical", rr.DepthImage(occ.astype(np.float32), colormap="inferno"),
+            static=True)
+    rho_c = _controller_rho(sc.result.policy, sc.lift(frame.cell_centers()))
+    if rho_c is not None:
+        img = rho_c.reshape(frame.pixels, frame.pixels).astype(np.float32)
+        rec.log("occupancy/controller", rr.DepthImage(img, colormap="inferno"), static=True)
+
+
+def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -> None:
+    """Per frame: m(x, t), the closed-loop field, the robots, their trails, P_t delta_0."""
+    problem, frame, X, show, fidx = sc.problem, sc.frame, sc.X, sc.show, sc.fidx
+    box, t = problem.box, sc.result.rollouts.t
+    R = X.shape[0]
+    mass = float(problem.initial.mass)
+    cell_area = float(np.prod(frame.h))
+    B = problem.bases(sc.lift(frame.cell_centers()))  # (P*P, n_terms)
+    W = problem.weights(t[fidx])  # (F, n_terms)
+    m_frames = (W @ B.T).reshape(len(fidx), frame.pixels, frame.pixels).astype(np.float32)
+    m_range = (float(min(0.0, m_frames.min())), float(max(m_frames.max(), 1e-12)))
+    # vector field grid (display coordinates), evaluated per frame
+    ax1 = np.linspace(box.lo[0], box.hi[0], arrows + 2)[1:-1]
+    ax2 = np.linspace(box.lo[1], box.hi[1], arrows + 2)[1:-1]
+    G1, G2 = np.meshgrid(ax1, ax2, indexing="xy")
+    Xa = np.stack([G1.ravel(), G2.ravel()], 1)
+    Xa_full = sc.lift(Xa)
+    spacing = 0.8 * min(np.diff(ax1)[0], np.diff(ax2)[0]) if arrows > 1 else 0.1
+    u_max = float(np.max(problem.u_max))
+    origins = frame.to_display(Xa)
+    colors = (np.array(_palette(show.shape[0])) * 255).astype(np.uint8)
+    for j, k in enumerate(fidx):
+        rec.set_time(TIMELINE, duration=float(t[k]))
+        rec.log("domain/objective_density",
+                rr.DepthImage(m_frames[j], colormap="viridis", depth_range=m_range))
+        Ua = np.asarray(sc.result.policy(Xa_full, float(t[k])), dtype=float)[:, :2]
+        tips = frame.to_display(Xa + Ua * spacing / u_max) - origins
+        rec.log("domain/vector_field", rr.Arrows2D(vectors=tips, origins=origins,
+                                                   colors=[220, 220, 220, 160], radii=0.15))
+        rec.log("domain/rollouts/robots",
+                rr.Points2D(frame.to_display(show[:, k]), radii=0.8, colors=colors))
+        k0 = fidx[max(0, j - trail_frames)]
+        seg = show[:, k0:k + 1]
+        step = max(1, seg.shape[1] // 30)
+        seg = np.concatenate([seg[:, ::step], seg[:, -1:]], axis=1) if seg.shape[1] > 1 else (
+            np.repeat(seg, 2, axis=1))
+        rec.log("domain/rollouts/trails",
+                rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.3))
+        rec.log("occupancy/transported",
+                rr.DepthImage((frame.histogram(X[:, k]) * mass / (R * cell_area)).astype(
+                    np.float32), colormap="inferno"))
+
+
+def _log_metrics(rr: Any, rec: Any, result: Any) -> None:
+    """The metric series over sim_time, the final scalars and the summary table."""
+    t = result.rollouts.t
+    times = rr.TimeColumn(TIMELINE, duration=t)
+    for name, values in result.series.items():
+        rec.send_columns(f"metrics/series/{name}", indexes=[times],
+                         columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+    rec.set_time(TIMELINE, duration=float(t[-1]))
+    for key, value in final_scalars(result.metrics).items():
+        rec.log(f"metrics/final/{key}", rr.Scalars(value))
+    rec.log("summary", rr.TextDocument("```\n" + format_metrics_table(result.metrics) + "\n```",
+                                       media_type="text/markdown"), static=True)
+
+
+def write_recording(
+    path: str | Path,
+    result: Any,
+    *,
+    pixels: int = 100,
+    n_frames: int = 200,
+    n_show: int = 64,
+    arrows: int = 15,
+    trail_frames: int = 10,
+    extra_properties: dict[str, Any] | None = None,
+) -> Path:
+    """Write the rerun recording of an :class:`~densnav.evaluation.EvaluationResult`.
+
+    Parameters
+    ----------
+    path
+        Destination ``.rrd`` (written atomically: temporary file, then rename).
+    result
+        The evaluation.
+    pixels
+        Grid resolution P of the density images (P x P).
+    n_frames
+        Number of animation frames over the horizon.
+    n_show
+        Number of rollouts drawn (the first ones).
+    arrows
+        Vector-field arrows per axis.
+    trail_frames
+        Length of the animated trails, in frames.
+    extra_properties
+        More recording properties (e.g. ``dataset``: a JSON-able provenance summary).
+    """
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    os.environ.setdefault("CI", "1")
+    problem = result.problem
+    box = problem.box
+    if box.n < 2:
+        raise DensnavError(f"recording: needs a domain of dimension >= 2, the problem has n = "
+                           f"{box.n}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    frame = DisplayFrame(tuple(box.lo[:2]), tuple(box.hi[:2]), int(pixels))
+    X = result.rollouts.X[..., :2]
+    R, K, _ = X.shape
+    fidx = np.unique(np.round(np.linspace(0, K - 1, min(n_frames, K))).astype(int))
+    scene = _Scene(result, frame, plane_lift(problem), X, X[: min(n_show, R)], fidx)
+    rec = rr.RecordingStream(APPLICATION_ID, send_properties=True)
+    rec.save(str(tmp), default_blueprint=_blueprint(rrb))
+    rec.send_recording_name(f"{problem.name}: {type(result.policy).__name__}")
+    props = _properties(result, extra_properties)
+    props["display_frame"] = {"json": json.dumps(frame.to_dict())}
+    for name, values in props.items():
+        rec.send_property(name, rr.AnyValues(**values))
+    _log_geometry(rr, rec, scene)
+    _log_occupancy(rr, rec, scene)
+    _log_frames(rr, rec, scene, arrows, trail_frames)
+    _log_metrics(rr, rec, result)
+    rec.flush()
+    rec.disconnect()
+    os.replace(tmp, path)
+    return path
+
+
+def final_scalars(metrics: dict[str, Any]) -> dict[str, float]:
+    """The numeric scalar metrics logged under ``/metrics/final`` (key -> value)."""
+    out: dict[str, float] = {}
+    for key, value in metrics.items():
+        if isinstance(value, bool):
+            out[key] = float(value)
+        elif isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value):
+            out[key] = float(value)
+    for u in metrics.get("unsafe", []) or []:
+        name = _safe(str(u["name"]))
+        for k in ("entry_fraction", "occupation", "gamma"):
+            out[f"unsafe/{name}/{k}"] = float(u[k])
+    return out
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+def _palette(n: int) -> list[tuple[float, float, float]]:
+    import colorsys
+
+    return [colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.65, 1.0) for i in range(max(n, 1))][:n]
