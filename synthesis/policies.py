@@ -7,8 +7,9 @@ ones. A new controller kind registers with one line::
 
     register_policy_kind("chain_controller", ChainController.from_artifact)
 
-Registered here: ``"controller"`` (:class:`~synthesis.controller.DensityController`, the plain
-program's feedback) and ``"stabilized_controller"`` (the stabilised policies, whose header's
+Registered here: ``"chain_controller"`` (:class:`~synthesis.chain.controller.ChainController`,
+the chain program's feedback), ``"controller"`` (:class:`~synthesis.controller.DensityController`,
+the paper program's feedback) and ``"stabilized_controller"`` (the stabilised policies, whose header's
 ``policy.kind`` names the class: :data:`STABILIZED_POLICIES`).
 """
 
@@ -23,6 +24,7 @@ from densnav_data.artifact import Artifact, read_artifact
 from densnav_data.errors import DensnavError
 from synthesis.absorbing import STABILIZED_KIND, StabilizedController
 from synthesis.alternating import PolynomialFeedback
+from synthesis.chain.controller import ChainController
 from synthesis.controller import DensityController
 
 PolicyLoader = Callable[[Artifact], Any]
@@ -77,5 +79,6 @@ def _load_stabilized(art: Artifact) -> Any:
     return policy
 
 
+register_policy_kind("chain_controller", ChainController.from_artifact)
 register_policy_kind("controller", DensityController.from_artifact)
 register_policy_kind(STABILIZED_KIND, _load_stabilized)

@@ -11,6 +11,8 @@ from densnav_data.geometry import Box
 from estimation.dictionaries import make_dictionary
 from synthesis import policies
 from synthesis.absorbing import AbsorbingSet, StabilizedController
+from synthesis.chain.controller import ChainController
+from synthesis.chain.grid import CellGrid
 from synthesis.controller import DensityController
 from synthesis.policies import load_policy, register_policy_kind, save_policy
 
@@ -27,8 +29,12 @@ def test_every_policy_kind_comes_back_from_its_own_artifact(tmp_path):
     ctrl = _controller()
     nset = AbsorbingSet(np.zeros(2), 0.3, 2.0, np.ones(2))
     stab = StabilizedController(ctrl.dictionary, ctrl.rho, ctrl.rho_bar, np.ones(2), 1e-3, nset)
+    grid = CellGrid.from_cells(Box.cube(2), (6, 5))
+    chain = ChainController(grid, np.random.default_rng(2).uniform(-1, 1, (grid.n_cells, 2)),
+                            np.ones(2))
     X = Box.cube(2).sample(np.random.default_rng(1), 50)
-    for policy, name in ((ctrl, "controller.npz"), (stab, "stabilized.npz")):
+    for policy, name in ((ctrl, "controller.npz"), (stab, "stabilized.npz"),
+                         (chain, "chain.npz")):
         back = load_policy(save_policy(policy, tmp_path / name))
         assert type(back) is type(policy)
         np.testing.assert_array_equal(back(X), policy(X))

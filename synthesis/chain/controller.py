@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
-from densnav_data.artifact import read_artifact, write_artifact
+from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance as make_provenance
 from synthesis.chain.grid import CellGrid
@@ -156,7 +156,11 @@ class ChainController:
     @classmethod
     def load(cls, path: str | os.PathLike) -> ChainController:
         """Read a controller artifact written by :meth:`save`."""
-        art = read_artifact(path, KIND)
+        return cls.from_artifact(read_artifact(path, KIND))
+
+    @classmethod
+    def from_artifact(cls, art: Artifact) -> ChainController:
+        """The controller held by an artifact of kind ``"chain_controller"``."""
         h = art.header
         try:
             grid = CellGrid.from_dict(h["grid"])
@@ -168,7 +172,7 @@ class ChainController:
                        objective_predicted=h.get("objective_predicted"),
                        provenance=h.get("provenance"), info=h.get("info"))
         except (KeyError, TypeError, ValueError) as exc:
-            raise DensnavError(f"{path}: chain controller header is invalid ({exc})") from exc
+            raise DensnavError(f"{art.path}: chain controller header is invalid ({exc})") from exc
 
     def __repr__(self) -> str:
         return (f"ChainController({'x'.join(map(str, self.grid.shape))} cells, "
