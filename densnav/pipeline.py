@@ -35,7 +35,7 @@ from sim.collect import collect as collect_data
 from synthesis.concentration import synthesize_concentrated
 from synthesis.problem import NavigationProblem
 from synthesis.stabilization import stabilize
-from synthesis.synthesizer import synthesize
+from synthesis.synthesizer import synthesize_paper
 
 
 def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:
@@ -125,7 +125,7 @@ def _synthesize(prob: NavigationProblem, operators: Any, dictionary: str | None,
     if method == "concentrated":
         syn = synthesize_concentrated(prob, operators, solver=syn_solver)
         return syn, syn.controller.dictionary.spec, syn_solver
-    return synthesize(prob, operators, dictionary=syn_dict, solver=syn_solver), syn_dict, syn_solver
+    return synthesize_paper(prob, operators, dictionary=syn_dict, solver=syn_solver), syn_dict, syn_solver
 
 
 def run_pipeline(

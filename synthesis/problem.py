@@ -23,8 +23,9 @@ from synthesis.spec import check_keys, number, vector
 
 TOP_KEYS = ("name", "description", "robot", "robot_kind", "equilibrium", "u_max", "domain",
             "initial", "objective", "unsafe", "synthesis", "stabilization", "evaluation")
-SYNTHESIS_KEYS = ("dictionary", "solver", "grid", "boundary_points", "quadrature_nodes", "floor",
-                  "ridge", "orthonormalize", "certificate", "boundary_flux")
+SYNTHESIS_KEYS = ("method", "cells", "interpolation", "dictionary", "solver", "grid",
+                  "boundary_points", "quadrature_nodes", "floor", "ridge", "orthonormalize",
+                  "certificate", "boundary_flux")
 EVALUATION_KEYS = ("horizon", "control_dt", "n_rollouts", "seed")
 
 

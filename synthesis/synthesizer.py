@@ -1,6 +1,6 @@
-"""Synthesize: build the navigation program, solve it and recover the feedback.
+"""The paper's program (method ``paper``): build it, solve it and recover the feedback.
 
-``synthesize(problem, operators, dictionary=None, solver="highs", **options)`` builds the
+``synthesize_paper(problem, operators, dictionary=None, solver="highs", **options)`` builds the
 weak-form program of Theorem 1 (:func:`synthesis.program.build_program`), solves it
 (:func:`synthesis.solve.solve`) and returns a :class:`SynthesisResult` whose ``controller`` is a
 :class:`~synthesis.controller.DensityController`. Infeasible / unbounded programs raise
@@ -30,7 +30,7 @@ SOLVERS = LIBRARY_SOLVERS
 DEFAULT_DICTIONARY = "legendre:8"
 DEFAULT_FLOOR = 1e-3
 
-__all__ = ["DEFAULT_DICTIONARY", "SOLVERS", "SynthesisResult", "diagnose", "synthesize"]
+__all__ = ["DEFAULT_DICTIONARY", "SOLVERS", "SynthesisResult", "diagnose", "synthesize_paper"]
 
 
 @dataclass
@@ -103,7 +103,7 @@ def diagnose(program: NavigationProgram, solver: str, status: str) -> str:
 _diagnose = diagnose
 
 
-def synthesize(
+def synthesize_paper(
     problem: NavigationProblem,
     operators: GeneratorOperators,
     dictionary: Dictionary | str | dict | None = None,
@@ -122,7 +122,7 @@ def synthesize(
     solver_options: dict[str, Any] | None = None,
     verbose: bool = False,
     diagnose: bool = True,
-    method: str = "auto",
+    solve_path: str = "auto",
 ) -> SynthesisResult:
     """Build and solve the navigation program, and recover the feedback.
 
@@ -145,7 +145,7 @@ def synthesize(
     boundary_flux
         Passed to :func:`synthesis.program.build_program` (``split_bounds`` defaults to True
         for Clarabel, which factors the split form ~5x faster, False otherwise).
-    method
+    solve_path
         Solve path, passed to :func:`synthesis.solve.solve` (``"auto"``: the dense path where
         it applies, else one full solve).
     diagnose
@@ -181,7 +181,7 @@ def synthesize(
                             split_bounds=(solver == "clarabel") if split_bounds is None
                             else split_bounds,
                             boundary_flux=boundary_flux or cfg.get("boundary_flux", "outflow"))
-    sol = solve(program.lp, method, solver=solver, ridge=ridge, verbose=verbose,
+    sol = solve(program.lp, solve_path, solver=solver, ridge=ridge, verbose=verbose,
                 solver_options=solver_options)
     if sol.status not in OK_STATUSES or sol.z is None:
         if not sol.status.startswith(("infeasible", "unbounded")):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from estimation.operators import single_integrator
-from synthesis import NavigationProblem, synthesize
+from synthesis import NavigationProblem, synthesize_paper
 from synthesis.rollout import monte_carlo_objective
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
@@ -29,7 +29,7 @@ PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
 def test_zero_face_flux_makes_legendre13_prediction_hold() -> None:
     """Prediction within 3 % (+ 2 standard errors) of the Monte-Carlo objective at D = 105."""
     p = NavigationProblem.from_toml(PROBLEMS / "example2-wide.toml")
-    r = synthesize(p, single_integrator(), "legendre:13", boundary_flux="zero")
+    r = synthesize_paper(p, single_integrator(), "legendre:13", boundary_flux="zero")
     X0 = p.initial.sample(np.random.default_rng(0), 500)
     mc = monte_carlo_objective(p, r.controller, X0, dt=0.05, horizon=500.0)
     assert mc.finite and mc.max_abs_u <= p.u_max.min()

@@ -1,4 +1,5 @@
-"""`densnav synthesize` end to end (analytic model), JSON output; failures write nothing."""
+"""`densnav synthesize` end to end (analytic model, both methods), JSON output; failures write
+nothing."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import numpy as np
 from densnav.cli import main
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
-from synthesis import DensityController, NavigationProblem
+from synthesis import ChainController, DensityController, NavigationProblem
+from synthesis.policies import load_policy
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
 WIDE = PROBLEMS / "example2-wide.toml"
@@ -20,22 +22,40 @@ def test_synthesize_json_and_artifact(tmp_path, capsys):
     out = tmp_path / "ctrl.npz"
     args = ["synthesize", "--problem", str(WIDE), "--model", "analytic:single-integrator",
             "--out", str(out), "--json"]
-    assert main(args) == 0
+    assert main(args + ["--cells", "64"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["status"] == "optimal"
-    assert summary["n_variables"] == 135 and summary["n_constraints"] > 135
-    assert summary["build_seconds"] >= 0 and summary["solve_seconds"] > 0
-    ctrl = DensityController.load(out)
+    assert summary["status"] == "optimal" and summary["method"] == "chain"
+    assert summary["cells"] == [64, 64] and summary["solver"] == "policy-iteration"
+    ctrl = ChainController.load(out)
     assert ctrl.objective_predicted == summary["objective_predicted"]
-    assert 150 < summary["objective_predicted"] < 234.7  # below the trivial bound of the contract
+    # the chain's value is below the trivial bound and within 0.2 % of the continuum optimum
+    # (233.89, the closed form of the open-loop optimum per initial state)
+    assert 233.4 < summary["objective_predicted"] < summary["objective_upper_bound"] < 234.7
     U = ctrl(np.array([[0.5, 0.5], [-1.0, 1.0]]))
     assert np.all(np.abs(U) <= 1.0)
     # existing output needs --overwrite
     assert main(args) == 2
     assert "already exists" in capsys.readouterr().err
-    assert main(args + ["--overwrite", "--solver", "clarabel", "--dictionary", "legendre:6"]) == 0
+    paper = args + ["--overwrite", "--method", "paper", "--solver", "clarabel", "--dictionary",
+                    "legendre:6"]
+    assert main(paper) == 0
     s2 = json.loads(capsys.readouterr().out)
-    assert s2["solver"] == "clarabel" and s2["dictionary"] == "legendre:6"
+    assert s2["method"] == "paper" and s2["solver"] == "clarabel"
+    assert s2["dictionary"] == "legendre:6" and s2["n_variables"] >= 3 * 28  # rho, rho_bar_1, 2
+    assert isinstance(load_policy(out), DensityController)
+
+
+def test_options_of_the_other_method_are_refused(tmp_path, capsys):
+    out = tmp_path / "ctrl.npz"
+    base = ["synthesize", "--problem", str(WIDE), "--model", "analytic:single-integrator",
+            "--out", str(out)]
+    assert main(base + ["--method", "paper", "--cells", "32"]) == 2
+    assert "--cells: not an option of method 'paper'" in capsys.readouterr().err
+    assert main(base + ["--dictionary", "legendre:6"]) == 2
+    assert "--dictionary: not an option of method 'chain'" in capsys.readouterr().err
+    assert main(base + ["--solver", "clarabel"]) == 2
+    assert "method 'chain' solves with one of ['exact', 'lp']" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_infeasible_problem_writes_nothing(tmp_path, capsys):
@@ -43,11 +63,16 @@ def test_infeasible_problem_writes_nothing(tmp_path, capsys):
     bad.write_text(WIDE.read_text() + '\n[[unsafe]]\nkind = "disk"\ncenter = [0.5, 0.0]\n'
                    'radius = 0.2\ngamma = 0.0\nname = "wall"\n')
     out = tmp_path / "ctrl.npz"
-    code = main(["synthesize", "--problem", str(bad), "--model", "analytic:single-integrator",
-                 "--out", str(out)])
+    cmd = ["synthesize", "--problem", str(bad), "--model", "analytic:single-integrator",
+           "--out", str(out)]
+    # the wide delta_0 covers the box, so it starts inside the hard disk: both methods refuse
+    assert main(cmd + ["--cells", "32"]) == 2
     err = capsys.readouterr().err
-    assert code == 2 and not out.exists()
+    assert "delta_0 puts mass" in err and "'wall'" in err and "Traceback" not in err
+    assert main(cmd + ["--method", "paper"]) == 2
+    err = capsys.readouterr().err
     assert "infeasible" in err and "'wall'" in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_bad_model_and_problem(tmp_path, capsys):
@@ -75,5 +100,5 @@ def test_operator_model_file(tmp_path, capsys):
     assert main(["synthesize", "--problem", str(WIDE), "--model", str(model), "--out", str(out),
                  "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["objective_predicted"] > 150 and s["model"] == str(model)
-    assert DensityController.load(out).info["model"] == str(model)
+    assert s["objective_predicted"] > 233.0 and s["model"] == str(model)
+    assert load_policy(out).info["model"] == str(model)

@@ -20,7 +20,7 @@ from densnav_data.errors import DensnavError
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
 from estimation.operators import single_integrator
-from synthesis import DensityController, NavigationProblem, synthesize
+from synthesis import DensityController, NavigationProblem, synthesize_paper
 from synthesis.rollout import integrate_rk4, monte_carlo_objective
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +32,7 @@ N_MC, DT, T = 500, 0.25, 500.0
 @pytest.fixture(scope="module")
 def wide():
     p = NavigationProblem.from_toml(PROBLEMS / "example2-wide.toml")
-    return p, synthesize(p, single_integrator())
+    return p, synthesize_paper(p, single_integrator())
 
 
 def test_saturated_and_finite_everywhere(wide):
@@ -102,7 +102,7 @@ def _with_wall(name: str, gamma: float, radius: float) -> NavigationProblem:
 @pytest.mark.slow
 def test_hard_obstacle_is_never_entered():
     p = _with_wall("example2-narrow", 0.0, 0.15)  # between c0 = (0.5, 0.5) and c = (0.5, -0.5)
-    r = synthesize(p, single_integrator())
+    r = synthesize_paper(p, single_integrator())
     X0 = p.initial.sample(np.random.default_rng(11), N_MC)
     mc = monte_carlo_objective(p, r.controller, X0, dt=DT, horizon=T)
     assert mc.entered["wall"] == 0.0
@@ -114,7 +114,7 @@ def test_hard_obstacle_is_never_entered():
 def test_probabilistic_obstacle_occupation_within_gamma():
     gamma = 0.5
     p = _with_wall("example2-wide", gamma, 0.2)
-    r = synthesize(p, single_integrator())
+    r = synthesize_paper(p, single_integrator())
     X0 = p.initial.sample(np.random.default_rng(12), N_MC)
     mc = monte_carlo_objective(p, r.controller, X0, dt=DT, horizon=T)
     occ, err = mc.occupation["wall"]
@@ -130,7 +130,7 @@ def test_data_driven_example2_within_2_percent_of_model_based(wide):
     ds = TrajectoryDataset.open(DATASET)
     est = GeneratorEDMD("legendre:2").fit_dataset(ds)
     ops = OperatorModel.from_estimator(est).operators("fields")
-    r = synthesize(p, ops)
+    r = synthesize_paper(p, ops)
     assert r.objective_predicted == pytest.approx(model_based.objective_predicted, rel=0.02)
     X0 = p.initial.sample(np.random.default_rng(13), N_MC)
     mc = monte_carlo_objective(p, r.controller, X0, dt=DT, horizon=T)

@@ -15,7 +15,7 @@ from estimation.dictionaries import make_dictionary
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
 from estimation.operators import double_integrator, single_integrator
-from synthesis import NavigationProblem, synthesize
+from synthesis import NavigationProblem, synthesize_paper
 from synthesis.program import build_program
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
@@ -29,7 +29,7 @@ def wide_dict() -> dict:
 
 @pytest.fixture(scope="module")
 def wide_result():
-    return synthesize(NavigationProblem.from_toml(WIDE), single_integrator())
+    return synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator())
 
 
 def test_weak_form_rows_match_the_pde_on_polynomials():
@@ -65,7 +65,7 @@ def test_constant_objective_is_mass_over_lambda():
     d = wide_dict()
     d["objective"][0]["basis"] = CONST
     p = NavigationProblem.from_dict(d)
-    r = synthesize(p, single_integrator())
+    r = synthesize_paper(p, single_integrator())
     assert r.objective_predicted == pytest.approx(p.initial.mass / 0.01, rel=1e-6)
 
 
@@ -74,7 +74,7 @@ def test_proposition1_recurrence_is_exact_for_k2():
     d = wide_dict()
     d["objective"] = [{"basis": CONST, "weight": {"kind": "exp_cos", "rate": 0.5, "omega": 1.0}}]
     p = NavigationProblem.from_dict(d)
-    r = synthesize(p, single_integrator())
+    r = synthesize_paper(p, single_integrator())
     assert r.program.relaxation
     assert any("relaxation" in n for n in r.notes)
     assert r.objective_predicted == pytest.approx(p.initial.mass * 0.5 / 1.25, rel=1e-5)
@@ -83,7 +83,7 @@ def test_proposition1_recurrence_is_exact_for_k2():
 def test_non_decaying_weights_are_refused_by_the_lp():
     p = NavigationProblem.from_toml(PROBLEMS / "example1.toml")
     with pytest.raises(DensnavError, match="does not decay"):
-        synthesize(p, single_integrator())
+        synthesize_paper(p, single_integrator())
 
 
 def test_example2_prediction_and_solvers_agree(wide_result):
@@ -93,9 +93,9 @@ def test_example2_prediction_and_solvers_agree(wide_result):
     assert r.objective_predicted == pytest.approx(174.0, rel=0.01)
     assert r.n_variables == 3 * 45
     assert r.program.lp.n_constraints == r.n_constraints
-    clar = synthesize(NavigationProblem.from_toml(WIDE), single_integrator(), solver="clarabel")
+    clar = synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator(), solver="clarabel")
     assert clar.objective_predicted == pytest.approx(r.objective_predicted, rel=1e-5)
-    mono = synthesize(NavigationProblem.from_toml(WIDE), single_integrator(),
+    mono = synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator(),
                       dictionary="monomial:8")
     assert mono.controller.dictionary.spec == "ortho:monomial:8"
     assert mono.objective_predicted == pytest.approx(r.objective_predicted, rel=1e-5)
@@ -104,7 +104,7 @@ def test_example2_prediction_and_solvers_agree(wide_result):
 def test_osqp_reports_its_status():
     p = NavigationProblem.from_toml(WIDE)
     try:
-        r = synthesize(p, single_integrator(), solver="osqp", solver_options={"max_iter": 3000})
+        r = synthesize_paper(p, single_integrator(), solver="osqp", solver_options={"max_iter": 3000})
     except DensnavError as exc:
         assert "status" in str(exc)
     else:
@@ -115,14 +115,14 @@ def test_osqp_reports_its_status():
 def test_certificate_does_not_bind_and_same_terms_merge(wide_result):
     d = wide_dict()
     d["stabilization"] = {"kind": "certificate"}
-    r = synthesize(NavigationProblem.from_dict(d), single_integrator())
+    r = synthesize_paper(NavigationProblem.from_dict(d), single_integrator())
     assert "certificate" in [b.name for b in r.program.densities]
     assert r.objective_predicted == pytest.approx(wide_result.objective_predicted, rel=1e-6)
     d = wide_dict()
     half = dict(d["objective"][0])
     half["basis"] = dict(half["basis"], amplitude=0.5)
     d["objective"] = [half, half]
-    r2 = synthesize(NavigationProblem.from_dict(d), single_integrator())
+    r2 = synthesize_paper(NavigationProblem.from_dict(d), single_integrator())
     assert len(r2.program.densities) == 1
     assert r2.objective_predicted == pytest.approx(wide_result.objective_predicted, rel=1e-6)
 
@@ -137,7 +137,7 @@ class _WeakOnly:
 
 
 def test_weak_form_only_operators(wide_result):
-    r = synthesize(NavigationProblem.from_toml(WIDE), _WeakOnly())
+    r = synthesize_paper(NavigationProblem.from_toml(WIDE), _WeakOnly())
     assert any("read off the weak form" in n for n in r.notes)
     assert r.objective_predicted == pytest.approx(wide_result.objective_predicted, rel=1e-6)
 
@@ -148,11 +148,11 @@ def test_infeasible_programs_name_the_culprit():
     d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 0.0,
                     "name": "wall"}]
     with pytest.raises(DensnavError, match=r"infeasible.*'wall' has gamma = 0 but delta_0"):
-        synthesize(NavigationProblem.from_dict(d), single_integrator())
+        synthesize_paper(NavigationProblem.from_dict(d), single_integrator())
     d["unsafe"][0]["gamma"] = 1e-4
     with pytest.raises(DensnavError,
                        match=r"infeasible.*safety wall.*gamma = 0.0001 may be too small"):
-        synthesize(NavigationProblem.from_dict(d), single_integrator())
+        synthesize_paper(NavigationProblem.from_dict(d), single_integrator())
 
 
 def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
@@ -164,20 +164,20 @@ def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
     d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 1e-4,
                     "name": "wall"}]
     with pytest.raises(DensnavError, match=r"status infeasible; likely cause: not diagnosed"):
-        synthesize(NavigationProblem.from_dict(d), single_integrator(), diagnose=False)
+        synthesize_paper(NavigationProblem.from_dict(d), single_integrator(), diagnose=False)
 
 
 def test_models_and_dictionaries_that_do_not_fit():
     p = NavigationProblem.from_toml(WIDE)
     with pytest.raises(DensnavError, match="state dimension 4 does not fit"):
-        synthesize(p, double_integrator())
+        synthesize_paper(p, double_integrator())
     other = make_dictionary("legendre:4", Box((-2.0, -2.0), (2.0, 2.0)))
     with pytest.raises(DensnavError, match="differs from the problem domain"):
-        synthesize(p, single_integrator(), dictionary=other)
+        synthesize_paper(p, single_integrator(), dictionary=other)
     with pytest.raises(DensnavError, match="solver 'gurobi'"):
-        synthesize(p, single_integrator(), solver="gurobi")
+        synthesize_paper(p, single_integrator(), solver="gurobi")
     with pytest.raises(DensnavError, match="does not parse"):
-        synthesize(p, single_integrator(), dictionary="chebyshev:3")
+        synthesize_paper(p, single_integrator(), dictionary="chebyshev:3")
 
 
 def test_projected_model_only_fits_its_own_dictionary():
@@ -187,18 +187,18 @@ def test_projected_model_only_fits_its_own_dictionary():
     U = rng.uniform(-1, 1, (4000, 2))
     est = GeneratorEDMD("legendre:4", box=p.box).fit(X, U, U.copy())
     ops = OperatorModel.from_estimator(est).operators("projected")
-    r = synthesize(p, ops, dictionary="legendre:4")
-    ref = synthesize(p, single_integrator(), dictionary="legendre:4")
+    r = synthesize_paper(p, ops, dictionary="legendre:4")
+    ref = synthesize_paper(p, single_integrator(), dictionary="legendre:4")
     assert r.objective_predicted == pytest.approx(ref.objective_predicted, rel=1e-6)
     with pytest.raises(DensnavError, match="cannot be used with legendre:8"):
-        synthesize(p, ops, dictionary="legendre:8")
+        synthesize_paper(p, ops, dictionary="legendre:8")
 
 
 def test_zero_flux_boundary_option(wide_result):
     p = NavigationProblem.from_toml(WIDE)
-    r = synthesize(p, single_integrator(), boundary_flux="zero")
+    r = synthesize_paper(p, single_integrator(), boundary_flux="zero")
     assert any(g.kind == "eq" and g.name.startswith("no outflow") for g in r.program.lp.groups)
     # deg-8 polynomials do not use inflow through the faces: the optimum is unchanged
     assert r.objective_predicted == pytest.approx(wide_result.objective_predicted, rel=1e-6)
     with pytest.raises(DensnavError, match="boundary_flux"):
-        synthesize(p, single_integrator(), boundary_flux="leaky")
+        synthesize_paper(p, single_integrator(), boundary_flux="leaky")

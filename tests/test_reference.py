@@ -19,7 +19,7 @@ from synthesis.reference import (
 from synthesis.reference.transcription import interval_cap as _interval_cap
 from synthesis.reference.transcription import time_grid as _time_grid
 from synthesis.rollout import integrate_rk4, monte_carlo_objective
-from synthesis.synthesizer import synthesize
+from synthesis.synthesizer import synthesize_paper
 
 
 def _example2(unsafe: list | None = None, rate: float = 0.01) -> NavigationProblem:
@@ -129,7 +129,7 @@ def test_relaxation_bounds_bracket_the_single_feedback_optimum() -> None:
          "weight": {"kind": "exp", "rate": 0.5}},
     ]
     p = NavigationProblem.from_dict(d)
-    res = synthesize(p, single_integrator(), "legendre:6")
+    res = synthesize_paper(p, single_integrator(), "legendre:6")
     X0 = p.initial.sample(np.random.default_rng(0), 200)
     mc = monte_carlo_objective(p, res.controller, X0, dt=0.1, horizon=150.0)
     b = relaxation_bounds(res, mc.mean, mc.stderr)

@@ -36,7 +36,7 @@ from synthesis.concentration import synthesize_concentrated
 from synthesis.reference import reference_objective
 from synthesis.safety import BarrierFilter
 from synthesis.stabilization import DEFAULT_DICTIONARY, stabilize, synthesize_absorbing
-from synthesis.synthesizer import synthesize
+from synthesis.synthesizer import synthesize_paper
 
 
 def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
@@ -49,7 +49,7 @@ def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
     opts.setdefault("diagnose", False)
     t0 = time.perf_counter()
     try:
-        res = synthesize(problem, operators, **opts)
+        res = synthesize_paper(problem, operators, **opts)
     except DensnavError as exc:
         return MethodOutcome(status=f"failed: {exc}", solve_seconds=time.perf_counter() - t0)
     seconds = float(getattr(res, "build_seconds", 0.0) or 0.0) + float(

@@ -1,8 +1,9 @@
 """``densnav synthesize``: solve a navigation problem's program and write the controller.
 
-``densnav synthesize --problem P.toml --model MODEL --out CTRL [--dictionary SPEC]
-[--solver highs|clarabel|osqp] [--json] [--overwrite]``; MODEL is an operator-model file or
-``analytic:single-integrator`` / ``analytic:double-integrator``.
+``densnav synthesize --problem P.toml --model MODEL --out CTRL [--method chain|paper]
+[--cells N] [--solver S] [--dictionary SPEC] [--json] [--overwrite]``; MODEL is an
+operator-model file or an analytic model (``analytic:single-integrator``,
+``analytic:double-integrator``, ...).
 """
 
 from __future__ import annotations
@@ -10,39 +11,109 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from densnav_data.errors import DensnavError
 from estimation.model import load_operators
 from synthesis import NavigationProblem, synthesize
+from synthesis.chain.solve import SOLVERS as CHAIN_SOLVERS
+from synthesis.methods import SYNTHESIS_METHODS, method_of
+from synthesis.synthesizer import SOLVERS as PAPER_SOLVERS
+
+DESCRIPTION = """\
+Solve the navigation program of PROBLEM with the vector fields or generators of MODEL (an
+operator-model file from `densnav fit`, or analytic:single-integrator) and write the feedback
+as a controller artifact. Nothing is written when the program is infeasible.
+
+methods:
+  chain  (default) the exact occupancy program on a Markov-chain discretisation of the PF
+         generator: a grid of --cells per axis, solved exactly (policy iteration; column
+         generation with probabilistic sets) or as one LP in HiGHS (--solver lp)
+  paper  the paper's weak-form program on a polynomial / RBF --dictionary, solved by
+         --solver highs|clarabel|osqp; feedback u = rho_bar / max(rho, floor)
+"""
+
+EXAMPLES = """\
+examples:
+  densnav synthesize --problem synthesis/problems/suite/u-trap.toml \\
+      --model analytic:single-integrator --out runs/u-trap.npz
+  densnav synthesize --problem P.toml --model model.npz --cells 256 --out ctrl.npz
+  densnav synthesize --problem P.toml --model model.npz --method paper --dictionary legendre:10 \\
+      --out ctrl.npz
+"""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``synthesize`` parser."""
     p = subparsers.add_parser(
-        "synthesize",
-        help="solve the navigation program for a problem and write the feedback controller",
-        description=(
-            "Build the paper's weak-form convex program for PROBLEM with the generators of MODEL "
-            "(an operator-model file from `densnav fit`, or analytic:single-integrator), solve it "
-            "and write the recovered feedback u = rho_bar / max(rho, floor) as a controller "
-            "artifact. Nothing is written when the program is infeasible or unbounded."),
-    )
+        "synthesize", help="solve the navigation program for a problem and write the feedback",
+        description=DESCRIPTION, epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--model", required=True,
-                   help="operator-model file, analytic:single-integrator or "
-                        "analytic:double-integrator")
+                   help="operator-model file, or analytic:single-integrator, "
+                        "analytic:double-integrator, analytic:flow-...")
     p.add_argument("--out", required=True, help="controller artifact to write (.npz)")
+    p.add_argument("--method", default=None, choices=sorted(SYNTHESIS_METHODS),
+                   help="synthesis method (default: the problem's [synthesis] method, else "
+                        "chain)")
+    p.add_argument("--cells", type=int, nargs="+", default=None, metavar="N",
+                   help="chain: cells per axis, one number or one per axis (default: the "
+                        "problem's [synthesis] cells, else 128 in 2-D, 20 in 4-D)")
+    p.add_argument("--interpolation", default=None, choices=("multilinear", "cell"),
+                   help="chain: how the controller reads the per-cell controls (default "
+                        "multilinear)")
+    p.add_argument("--hold", type=float, default=None,
+                   help="chain: control period the feedback is held for (default: the "
+                        "problem's [evaluation] control_dt, else 0.1 s; 0: continuous time)")
+    p.add_argument("--solver", default=None,
+                   choices=sorted(set(CHAIN_SOLVERS) | set(PAPER_SOLVERS)),
+                   help=f"chain: {' or '.join(CHAIN_SOLVERS)} (default exact); paper: "
+                        f"{', '.join(PAPER_SOLVERS)} (default: the problem's, else highs)")
     p.add_argument("--dictionary", default=None,
-                   help="dictionary spec (default: the problem's [synthesis] dictionary or "
-                        "legendre:8), e.g. legendre:10, rbf:grid=10,width=0.25")
-    p.add_argument("--solver", default=None, choices=("highs", "clarabel", "osqp"),
-                   help="LP solver (default: the problem's, else highs); osqp solves the ridge QP")
+                   help="paper: dictionary spec (default: the problem's [synthesis] dictionary "
+                        "or legendre:8), e.g. legendre:10, rbf:grid=10,width=0.25")
     p.add_argument("--mode", default="fields", choices=("fields", "projected"),
-                   help="how an operator-model file gives the weak form (default fields)")
+                   help="how an operator-model file gives the operators (default fields; the "
+                        "chain method needs fields)")
     p.add_argument("--json", action="store_true",
                    help="print the result summary as one JSON object")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=run)
+
+
+def method_options(args: argparse.Namespace, method: str) -> dict[str, Any]:
+    """The keyword arguments of the method's function from the command line, each checked to
+    belong to the method."""
+    chain_only = {"cells": args.cells, "interpolation": args.interpolation, "hold": args.hold}
+    paper_only = {"dictionary": args.dictionary}
+    mine, other = (chain_only, paper_only) if method == "chain" else (paper_only, chain_only)
+    given = [f"--{k}" for k, v in other.items() if v is not None]
+    if given:
+        raise DensnavError(f"{', '.join(given)}: not an option of method {method!r}")
+    solvers = CHAIN_SOLVERS if method == "chain" else PAPER_SOLVERS
+    if args.solver is not None and args.solver not in solvers:
+        raise DensnavError(f"--solver {args.solver}: method {method!r} solves with one of "
+                           f"{list(solvers)}")
+    out = {k: v for k, v in mine.items() if v is not None}
+    if args.solver is not None:
+        out["solver"] = args.solver
+    if method == "chain" and args.cells is not None and len(args.cells) == 1:
+        out["cells"] = args.cells[0]
+    return out
+
+
+def describe(result: Any, method: str) -> str:
+    """One line on the result (and its notes)."""
+    s = result.summary()
+    if method == "chain":
+        size = "x".join(map(str, s["cells"]))
+        what = (f"{size} cells ({s['n_viable_cells']:,} viable), {s['solver']}, "
+                f"upper bound {s['objective_upper_bound']:.4g}")
+    else:
+        what = f"{s['n_variables']} variables, {s['n_constraints']} constraints"
+    return (f"status {result.status}, predicted objective {result.objective_predicted:.6g} "
+            f"({what}; {result.solve_seconds:.2f} s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,18 +122,18 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.overwrite:
         raise DensnavError(f"--out {out}: already exists (pass --overwrite)")
     problem = NavigationProblem.from_toml(args.problem)
+    method = method_of(problem, args.method)
+    options = method_options(args, method)
     operators = load_operators(args.model, args.mode)
-    result = synthesize(problem, operators, dictionary=args.dictionary, solver=args.solver)
+    result = synthesize(problem, operators, method=method, **options)
     result.controller.info["model"] = args.model
     result.controller.save(out, overwrite=args.overwrite)
-    summary = result.summary() | {"out": str(out), "problem": problem.name, "model": args.model}
+    summary = result.summary() | {"method": method, "out": str(out), "problem": problem.name,
+                                  "model": args.model}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{problem.name}: status {result.status}, predicted objective "
-              f"{result.objective_predicted:.4g} ({result.n_variables} variables, "
-              f"{result.n_constraints} constraints; build {result.build_seconds:.2f} s, solve "
-              f"{result.solve_seconds:.2f} s) -> {out}")
+        print(f"{problem.name}: {describe(result, method)} -> {out}")
         for note in result.notes:
             print(f"  note: {note}")
     return 0

@@ -179,9 +179,12 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
     hard = [r for r in problem.unsafe if float(r.gamma) == 0.0]
     A = int(np.prod([inp.n_atoms for inp in rates.inputs]))
     margin = hold * speed_bounds(fields, grid, u_max) if hold > 0 else None
+    blocked_by = []
     for region in problem.unsafe:
         if float(region.gamma) == 0.0:
-            blocked |= touching_cells(region, grid)
+            cells = touching_cells(region, grid)
+            blocked |= cells
+            blocked_by.append((str(region.name), cells))
             continue
         W = np.repeat(touching_cells(region, grid).astype(float)[:, None], A, axis=1)
         if margin is not None:
@@ -197,7 +200,7 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
         cells = np.flatnonzero(zone)
         mask = np.ones((grid.n_cells, A), dtype=bool)
         mask[cells] = hold_action_mask(hard, fields, grid, rates, hold, cells)
-    chain = ControlledChain(rates, lam, b, d, blocked, constraints, notes, mask, zone)
+    chain = ControlledChain(rates, lam, b, d, blocked, constraints, notes, mask, zone, blocked_by)
     if chain.reflected_faces:
         chain.notes.append(f"{chain.reflected_faces} drift rates through the box faces reflected "
                            "(no input moves those axes)")

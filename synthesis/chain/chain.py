@@ -88,6 +88,7 @@ class ControlledChain:
     notes: list[str] = field(default_factory=list)
     action_mask: np.ndarray | None = None
     hold_zone: np.ndarray | None = None  # cells whose actions the hold restricts
+    blocked_by: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (set, its cells)
 
     def __post_init__(self) -> None:
         if not self.discount > 0:
@@ -103,9 +104,12 @@ class ControlledChain:
         if stranded > 1e-12 * max(float(self.initial.sum()), 1e-300):
             cell = int(np.flatnonzero(~self.live & (self.initial > 0))[0])
             where = np.round(self.grid.centres(np.array([cell]))[0], 4).tolist()
+            names = [name for name, cells in self.blocked_by if cells[cell]]
+            why = (f"touch the hard set {names[0]!r}" if names else
+                   "cannot avoid a hard set or the box's faces")
             raise DensnavError(
-                f"chain: delta_0 puts mass {stranded:.3g} on cells that touch a hard unsafe set "
-                f"or cannot avoid one (first at {where}); refine the grid or move the set")
+                f"chain: delta_0 puts mass {stranded:.3g} of {float(self.initial.sum()):.3g} on "
+                f"cells that {why} (first at {where}); refine the grid or move the set")
 
     @property
     def grid(self) -> CellGrid:

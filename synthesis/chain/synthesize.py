@@ -214,7 +214,8 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
     return ChainController(
         grid, chain.controls(policy), chain.rates.u_max, value=solution.evaluation.V,
         occupancy=solution.evaluation.rho,
-        interpolation=interpolation or DEFAULT_INTERPOLATION, exact=chain.hold_zone,
+        interpolation=(interpolation or (problem.synthesis or {}).get("interpolation")
+                       or DEFAULT_INTERPOLATION), exact=chain.hold_zone,
         lookahead=lookahead, problem=problem.to_dict(), objective_predicted=value,
         provenance=provenance(method="chain", cells=list(grid.shape), solver=solution.method,
                               hold=hold, operators=info["operators"]),

@@ -38,7 +38,7 @@ from synthesis.problem import NavigationProblem  # noqa: E402
 from synthesis.reference import reference_objective  # noqa: E402
 from synthesis.rollout import monte_carlo_objective  # noqa: E402
 from synthesis.stabilization import stabilize  # noqa: E402
-from synthesis.synthesizer import synthesize  # noqa: E402
+from synthesis.synthesizer import synthesize_paper  # noqa: E402
 
 
 def _problem(name: str, stab: dict | None = None) -> NavigationProblem:
@@ -84,7 +84,7 @@ def main() -> int:
         ref = float(reference_objective(p, X0).mean() * p.initial.mass)
         plain_T = 500.0
         try:
-            base = synthesize(p, ops, "legendre:8")
+            base = synthesize_paper(p, ops, "legendre:8")
         except Exception as exc:  # noqa: BLE001 - polynomials are infeasible for narrow delta_0
             print(f"| {name:15s} | {'legendre:8':38s} | failed: {str(exc)[-90:]}")
         else:
@@ -97,7 +97,7 @@ def main() -> int:
             kinds += ["legendre:12", "legendre:16", "rbf:grid=14,width=0.18"]
         for spec in kinds:
             try:
-                r = synthesize(p, ops, spec)
+                r = synthesize_paper(p, ops, spec)
             except Exception as exc:  # noqa: BLE001 - report and continue
                 print(f"| {name:15s} | {spec:38s} | failed: {str(exc)[:80]}")
                 continue

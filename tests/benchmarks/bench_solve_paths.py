@@ -37,7 +37,7 @@ from synthesis.concentration import synthesize_concentrated  # noqa: E402
 from synthesis.lp_solvers import solve_with_library  # noqa: E402
 from synthesis.program import build_program  # noqa: E402
 from synthesis.stabilization import DEFAULT_DICTIONARY, synthesize_absorbing  # noqa: E402
-from synthesis.synthesizer import synthesize  # noqa: E402
+from synthesis.synthesizer import synthesize_paper  # noqa: E402
 
 EXAMPLE2 = ("legendre:8", "legendre:13", "ortho:rbf:grid=10,width=0.25")
 SUITE = ("example2-wide", "example2-narrow", "disk-hard", "disk-probabilistic", "u-trap",
@@ -103,7 +103,7 @@ def main() -> None:
     ops = fitted_operators(str(DEFAULT_DATASET))[0]
     for name in args.problems:
         p = load_problem(name)
-        runs = [("model", lambda p=p: synthesize(p, analytic_operators(p), diagnose=False))]
+        runs = [("model", lambda p=p: synthesize_paper(p, analytic_operators(p), diagnose=False))]
         if p.n_dims == 2:
             runs.append(("concentrated", lambda p=p: synthesize_concentrated(p, ops)))
         if p.n_dims == 2 and p.max_order == 1 and not p.unsafe:

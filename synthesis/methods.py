@@ -1,0 +1,47 @@
+"""``synthesize``: one entry for densnav's synthesis methods.
+
+* ``"chain"`` (default): the exact occupancy program on a Markov-chain discretisation of the
+  estimated PF generator (:func:`synthesis.chain.synthesize.synthesize_chain`,
+  ``docs/markov-chain.md``); its controller is a
+  :class:`~synthesis.chain.controller.ChainController`;
+* ``"paper"``: the paper's weak-form polynomial / RBF program, Theorem 1 and Proposition 1
+  (:func:`synthesis.synthesizer.synthesize_paper`, ``docs/program.md``); its controller is a
+  :class:`~synthesis.controller.DensityController`.
+
+The method is the argument, else the problem's ``[synthesis] method``, else ``"chain"``.
+Options are passed on to the method's function (its keyword arguments).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from densnav_data.errors import DensnavError
+from synthesis.chain.synthesize import synthesize_chain
+from synthesis.synthesizer import synthesize_paper
+
+#: method name -> ``synthesize(problem, operators, **options)``
+SYNTHESIS_METHODS: dict[str, Callable[..., Any]] = {
+    "chain": synthesize_chain,
+    "paper": synthesize_paper,
+}
+DEFAULT_METHOD = "chain"
+
+
+def method_of(problem: Any, method: str | None = None) -> str:
+    """The synthesis method to use: ``method``, else the problem's, else the default."""
+    name = method or (problem.synthesis or {}).get("method") or DEFAULT_METHOD
+    if name not in SYNTHESIS_METHODS:
+        raise DensnavError(f"synthesis method {name!r} is not one of {sorted(SYNTHESIS_METHODS)}")
+    return str(name)
+
+
+def synthesize(problem: Any, operators: Any, *, method: str | None = None, **options: Any
+               ) -> Any:
+    """Synthesise a feedback for ``problem`` from ``operators`` (see the module docstring).
+
+    Returns the method's result: ``status``, ``objective_predicted``, ``controller``,
+    ``notes``, ``solve_seconds`` and ``summary()`` are common to all of them.
+    """
+    return SYNTHESIS_METHODS[method_of(problem, method)](problem, operators, **options)
