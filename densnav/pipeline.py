@@ -33,6 +33,7 @@ from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
 from sim.collect import collect as collect_data
 from synthesis.concentration import synthesize_concentrated
+from synthesis.methods import synthesize
 from synthesis.problem import NavigationProblem
 from synthesis.stabilization import stabilize
 from synthesis.synthesizer import synthesize_paper
@@ -50,7 +51,7 @@ def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:
     return path
 
 
-PIPELINE_METHODS = ("concentrated", "program")
+PIPELINE_METHODS = ("chain", "paper", "concentrated")
 
 
 @dataclass
@@ -110,22 +111,27 @@ def _fit(run_dir: Path, ds: TrajectoryDataset, ds_path: Path, fit_dictionary: st
 
 def _synthesize(prob: NavigationProblem, operators: Any, dictionary: str | None,
                 solver: str | None, method: str, log: Callable[[str], None]
-                ) -> tuple[Any, str | None, str]:
+                ) -> tuple[Any, str | None, str | None]:
     """The problem's stabilising mechanism when it names one, else ``method``; the result,
-    the synthesis dictionary and the solver."""
-    syn_dict = dictionary or prob.synthesis.get("dictionary")
-    syn_solver = solver or prob.synthesis.get("solver", "highs")
-    kind = str(prob.stabilization.get("kind", "none"))
-    log(f"[3/4] synthesis ({method if kind == 'none' else 'stabilized'}, "
-        f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
+    the synthesis dictionary (paper methods) and the solver."""
     if method not in PIPELINE_METHODS:
         raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
-    if kind != "none":  # the stabilising mechanisms (absorbing set, alternating)
+    kind = str(prob.stabilization.get("kind", "none"))
+    syn_dict = dictionary or prob.synthesis.get("dictionary")
+    if method == "chain" and kind == "none":
+        log(f"[3/4] synthesis (chain program{f', solver {solver}' if solver else ''})")
+        return synthesize(prob, operators, method="chain",
+                          **({"solver": solver} if solver else {})), None, solver
+    syn_solver = solver or prob.synthesis.get("solver", "highs")
+    log(f"[3/4] synthesis ({method if kind == 'none' else 'stabilized'}, "
+        f"{syn_dict or 'default dictionary'}, {syn_solver}, stabilization {kind})")
+    if kind != "none":  # the paper's stabilising mechanisms (absorbing set, alternating)
         return stabilize(prob, operators, syn_dict), syn_dict, syn_solver
     if method == "concentrated":
         syn = synthesize_concentrated(prob, operators, solver=syn_solver)
         return syn, syn.controller.dictionary.spec, syn_solver
-    return synthesize_paper(prob, operators, dictionary=syn_dict, solver=syn_solver), syn_dict, syn_solver
+    return (synthesize_paper(prob, operators, dictionary=syn_dict, solver=syn_solver), syn_dict,
+            syn_solver)
 
 
 def run_pipeline(
@@ -140,7 +146,7 @@ def run_pipeline(
     fit_drift: bool = False,
     dictionary: str | None = None,
     solver: str | None = None,
-    method: str = "concentrated",
+    method: str = "chain",
     n_rollouts: int | None = None,
     horizon: float | None = None,
     control_dt: float | None = None,
@@ -171,10 +177,11 @@ def run_pipeline(
         problem whose ``[stabilization]`` kind is not ``none`` is synthesised with
         ``synthesis.stabilization.stabilize`` instead of ``synthesize``.
     method
-        ``"concentrated"`` (default): the program on a multi-resolution RBF dictionary refined on
-        the objective's peaks (:func:`synthesis.concentration.synthesize_concentrated`; about 0.97
-        of the open-loop optimum on Example 2); ``"program"``: the program as printed on
-        ``dictionary`` (legendre:8 for Example 2: about 0.74).
+        ``"chain"`` (default): the exact occupancy program on a Markov-chain discretisation
+        (:func:`synthesis.chain.synthesize.synthesize_chain`); ``"paper"``: the paper's program
+        as printed on ``dictionary`` (legendre:8 for Example 2); ``"concentrated"``: the
+        paper's program on a multi-resolution RBF dictionary refined on the objective's peaks
+        (:func:`synthesis.concentration.synthesize_concentrated`).
     n_rollouts, horizon, control_dt, seed, reference_rollouts
         Evaluation settings (default: the problem's ``[evaluation]`` section, else 500 / 500 s /
         0.1 s).
@@ -215,7 +222,7 @@ def run_pipeline(
     paths["controller"] = run_dir / "controller.npz"
     timings["synthesis"] = time.perf_counter() - t0
     log(f"      status {syn.status}, predicted objective {syn.objective_predicted:.6g} "
-        f"({syn.n_variables} variables, {syn.n_constraints} constraints)")
+        f"({syn.solve_seconds:.2f} s)")
 
     # 4. evaluate
     t0 = time.perf_counter()

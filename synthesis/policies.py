@@ -7,10 +7,11 @@ ones. A new controller kind registers with one line::
 
     register_policy_kind("chain_controller", ChainController.from_artifact)
 
-Registered here: ``"chain_controller"`` (:class:`~synthesis.chain.controller.ChainController`,
-the chain program's feedback), ``"controller"`` (:class:`~synthesis.controller.DensityController`,
-the paper program's feedback) and ``"stabilized_controller"`` (the stabilised policies, whose header's
-``policy.kind`` names the class: :data:`STABILIZED_POLICIES`).
+Registered here: ``"chain_controller"`` (the chain program's feedback,
+:class:`~synthesis.chain.controller.ChainController`), ``"controller"`` (the paper program's,
+:class:`~synthesis.controller.DensityController`) and ``"stabilized_controller"`` (the
+stabilised policies, whose header's ``policy.kind`` names the class:
+:data:`STABILIZED_POLICIES`).
 """
 
 from __future__ import annotations

@@ -28,15 +28,15 @@ def test_demo_writes_a_sane_run_folder(demo_run, capsys):
         assert (demo_run / name).is_file(), name
     m = read_metrics(demo_run)
     pred, mc = m["objective_predicted"], m["objective_mc"]
-    # the program's prediction is honest: within 5% of the MuJoCo Monte-Carlo objective
-    assert abs(mc - pred) / pred < 0.05
+    # the chain program's prediction is honest: within 1 % of the MuJoCo Monte-Carlo objective
+    # (measured +0.03 %), and the feedback is within 1 % of the open-loop optimum per state
+    assert abs(mc - pred) / pred < 0.01
     assert m["objective_mc_stderr"] < 0.05 * mc
     assert m["max_abs_u"] <= 1.0 + 1e-12  # u_max = 1 (saturated controller)
     assert m["unsafe_entry_fraction"] == 0.0  # Example 2 has no unsafe set
     assert m["n_rollouts"] == 100
     assert abs(m["objective_tail_estimate"]) <= m["objective_tail_bound"]
-    if m["optimality_ratio"] is not None:
-        assert 0.0 < m["optimality_ratio"] <= 1.0 + 1e-3
+    assert 0.99 <= m["optimality_ratio"] <= 1.0 + 1e-3
     rec = read_recording(demo_run)
     assert rec.scalar("/metrics/final/objective_mc") == pytest.approx(mc)
     assert rec.properties["dataset"]["summary_json"] != "null"

@@ -93,10 +93,11 @@ def test_example2_prediction_and_solvers_agree(wide_result):
     assert r.objective_predicted == pytest.approx(174.0, rel=0.01)
     assert r.n_variables == 3 * 45
     assert r.program.lp.n_constraints == r.n_constraints
-    clar = synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator(), solver="clarabel")
+    clar = synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator(),
+                            solver="clarabel")
     assert clar.objective_predicted == pytest.approx(r.objective_predicted, rel=1e-5)
     mono = synthesize_paper(NavigationProblem.from_toml(WIDE), single_integrator(),
-                      dictionary="monomial:8")
+                            dictionary="monomial:8")
     assert mono.controller.dictionary.spec == "ortho:monomial:8"
     assert mono.objective_predicted == pytest.approx(r.objective_predicted, rel=1e-5)
 
@@ -104,7 +105,8 @@ def test_example2_prediction_and_solvers_agree(wide_result):
 def test_osqp_reports_its_status():
     p = NavigationProblem.from_toml(WIDE)
     try:
-        r = synthesize_paper(p, single_integrator(), solver="osqp", solver_options={"max_iter": 3000})
+        r = synthesize_paper(p, single_integrator(), solver="osqp",
+                             solver_options={"max_iter": 3000})
     except DensnavError as exc:
         assert "status" in str(exc)
     else:

@@ -1,7 +1,7 @@
 """``densnav demo``: the whole pipeline on the paper's Example 2 (velocity robot).
 
-Shipped dataset (or ``--collect``) -> generator EDMD fit -> convex program -> MuJoCo closed-loop
-evaluation -> run folder with metrics.json, recording.rrd (rerun) and figure.png.
+Shipped dataset (or ``--collect``) -> generator EDMD fit -> the chain program -> MuJoCo
+closed-loop evaluation -> run folder with metrics.json, recording.rrd (rerun) and figure.png.
 """
 
 from __future__ import annotations
@@ -10,14 +10,14 @@ import argparse
 import sys
 
 from densnav.commands.options import add_closed_loop_options, command_parser
-from densnav.pipeline import fresh_run_dir, run_pipeline
+from densnav.pipeline import PIPELINE_METHODS, fresh_run_dir, run_pipeline
 
 EPILOG = """\
 examples:
   densnav demo                       # run folder under runs/
   densnav demo --out runs/my-demo
   densnav demo --collect             # collect a fresh dataset first
-  densnav demo --method program      # the program exactly as printed (legendre:8)
+  densnav demo --method paper        # the paper's program exactly as printed (legendre:8)
   densnav replay runs/my-demo        # open the recording afterwards
 """
 
@@ -33,9 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="trajectory dataset (default datasets/velocity-robot.zarr)")
     p.add_argument("--collect", action="store_true",
                    help="collect a fresh dataset into the run folder instead")
-    p.add_argument("--method", choices=("concentrated", "program"), default="concentrated",
-                   help="concentrated (default): the program on RBFs refined on the objective's "
-                        "peak (~0.97 of the optimum); program: as printed, legendre:8 (~0.74)")
+    p.add_argument("--method", choices=PIPELINE_METHODS, default="chain",
+                   help="chain (default): the exact occupancy program on a Markov-chain "
+                        "discretisation; paper: the paper's program as printed (legendre:8); "
+                        "concentrated: the paper's program on RBFs refined on the objective's "
+                        "peak")
     add_closed_loop_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
