@@ -22,7 +22,8 @@ DENSE_DICTIONARY = "ortho:rbf:grid=10,width=0.25"
 
 
 def _run() -> bs.SuiteResult:
-    """densnav (1.5 s solve) on Example 2, the baselines on both problems."""
+    """densnav's chain program (analytic fields) on Example 2, the baselines on both
+    problems."""
     a = bs.run_suite(PROBLEMS[:1], METHODS, bs.SuiteSettings(**FAST))
     b = bs.run_suite(PROBLEMS[1:], BASELINES, bs.SuiteSettings(**FAST))
     return bs.SuiteResult(rows=a.rows + b.rows, trajectories={**a.trajectories, **b.trajectories},
@@ -30,10 +31,10 @@ def _run() -> bs.SuiteResult:
 
 
 def _dense_run() -> list[dict]:
-    """densnav-model on the RBF dictionary whose LP the dense interior-point path answers
+    """paper-model on the RBF dictionary whose LP the dense interior-point path answers
     after a crossover (the path that used to depend on a time budget)."""
     settings = bs.SuiteSettings(**FAST, dictionary=DENSE_DICTIONARY)
-    return bs.run_suite(PROBLEMS[:1], ["densnav-model"], settings).rows
+    return bs.run_suite(PROBLEMS[:1], ["paper-model"], settings).rows
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,8 @@ def run_twice():
 def test_suite_problems_parse_and_have_cards():
     names = [p.stem for p in bs.suite_problems()]
     assert set(names) >= {"example2-wide", "example2-narrow", "disk-hard", "disk-probabilistic",
-                          "two-targets", "u-trap", "force-example2"}
+                          "two-targets", "u-trap", "force-example2", "maze", "narrow-gap",
+                          "mixed-obstacles", "close-start", "crossing-zone"}
     card = (bs.SUITE_DIR / "README.md").read_text()
     for name in names:
         problem = bs.load_problem(name)
@@ -110,12 +112,16 @@ def test_ratios_and_safety_figures_are_consistent(run_twice):
         # J / J_ref is the mean objective on the reference's initial states over the reference
         assert r["optimality_ratio"] == pytest.approx(
             r["objective_on_reference_states"] / r["objective_reference"])
-        if method != "reference":
-            # no feedback beats the per-initial-state open-loop optimum (Monte-Carlo identical
-            # states, so only the time discretisation of the closed loop, ~1e-3, separates them)
-            assert r["optimality_ratio"] <= 1.0 + 2e-3, (prob, method)
-    # saturated P-control is within 1% of the bound on Example 2 (the issue's measured 99.6%)
+        if method != "reference" and r.get("safety_satisfied", True):
+            # J_ref takes per state the best admissible rollout: no admissible method exceeds it
+            assert r["optimality_ratio"] <= 1.0 + 1e-12, (prob, method)
+    # saturated P-control is within 1% of the bound on Example 2 (the issue's measured 99.6%),
+    # and so is densnav's chain program, whose prediction is within 1 % of what it achieves
     assert rows[("example2-wide", "proportional")]["optimality_ratio"] > 0.99
+    chain = rows[("example2-wide", "densnav-model")]
+    assert chain["optimality_ratio"] > 0.99
+    assert abs(chain["objective_relative_gap"]) < 0.01
+    assert "safety_filter" not in chain["info"] and chain["info"]["cells"] == [128, 128]
     # probabilistic obstacle: P-control goes straight through it, the obstacle-aware ones do not
     p_row = rows[("disk-probabilistic", "proportional")]
     assert p_row["unsafe_entry_fraction"] > 0.9
@@ -123,6 +129,26 @@ def test_ratios_and_safety_figures_are_consistent(run_twice):
     for m in ("potential-field", "density-feedback"):
         assert rows[("disk-probabilistic", m)]["unsafe_entry_fraction"] == 0.0
         assert rows[("disk-probabilistic", m)]["unsafe"][0]["occupation"] == 0.0
+
+
+@pytest.mark.slow
+def test_reference_is_the_best_admissible_value_per_state():
+    """On u-trap the open-loop optimiser starts from the chain's trajectories: J_ref per state is
+    the best of its value and the admissible rollouts' (P-control goes through the U: not
+    admissible), and densnav's chain feedback is within 1 % of it."""
+    s = bs.SuiteSettings(**{**FAST, "n_rollouts": 12, "n_reference": 2, "horizon": 40.0},
+                         cells=64)
+    res = bs.run_suite(["u-trap"], ["densnav-model", "proportional", "proportional-barrier",
+                                    "reference"], s)
+    rows = {r["method"]: r for r in res.rows}
+    chain, prop, ref = rows["densnav-model"], rows["proportional"], rows["reference"]
+    assert chain["unsafe_entry_fraction"] == 0.0 and prop["unsafe_entry_fraction"] > 0.5
+    assert set(ref["info"]["attained_by"]) == {"densnav-model", "proportional-barrier"}
+    assert chain["optimality_ratio"] <= 1.0 + 1e-12
+    assert ref["objective_mc"] >= ref["info"]["open_loop"] - 1e-12
+    assert chain["optimality_ratio"] > 0.99  # the chain's feedback is near the best known
+    text = res.table()
+    assert "J_ref: open loop" in text and "trivial bound mass0 max b / lambda" in text
 
 
 @pytest.mark.slow
@@ -175,16 +201,18 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     assert main(["bench", "--rollouts", "1", "--out", str(tmp_path)]) == 2
 
 
-def test_registry_lists_the_new_densnav_methods_and_their_na_rows():
-    new = ("densnav-concentrated", "densnav-absorbing")
-    assert set(new) <= set(bs.METHODS) and set(new) <= set(bs.DEFAULT_METHODS)
+def test_registry_lists_the_methods_and_their_na_rows():
+    assert {"densnav", "densnav-model", "densnav-fine", "paper", "reference"} <= set(
+        bs.DEFAULT_METHODS)
+    paper = ("paper-concentrated", "paper-absorbing")
+    assert set(paper) <= set(bs.METHODS)
     ctx = bs.BenchContext(bs.SuiteSettings(**FAST))
     force, hard = bs.load_problem("force-example2"), bs.load_problem("disk-hard")
-    for m in new:  # decided before any fit or solve
+    for m in paper:  # decided before any fit or solve
         assert bs.METHODS[m](force, np.zeros((2, 4)), ctx).status.startswith("n/a:")
-    skipped = bs.METHODS["densnav-absorbing"](hard, np.zeros((2, 2)), ctx)
+    skipped = bs.METHODS["paper-absorbing"](hard, np.zeros((2, 2)), ctx)
     assert "skipped by default" in skipped.status
     two = bs.load_problem("two-targets")
-    assert "K = 1" in bs.METHODS["densnav-absorbing"](two, np.zeros((2, 2)), ctx).status
-    assert "skipped by default" in bs.METHODS["densnav-concentrated"](two, np.zeros((2, 2)),
-                                                                      ctx).status
+    assert "K = 1" in bs.METHODS["paper-absorbing"](two, np.zeros((2, 2)), ctx).status
+    assert "skipped by default" in bs.METHODS["paper-concentrated"](two, np.zeros((2, 2)),
+                                                                    ctx).status

@@ -1,20 +1,22 @@
-"""The built-in methods of the benchmark suite (registered in the method registry).
+"""The built-in paper-program and baseline methods of the benchmark suite (registered in the
+method registry; densnav's chain methods are in :mod:`densnav.benchmark.chain_methods`).
 
-* ``densnav-data``: the convex program on operators fitted from the shipped dataset
+* ``paper``: the paper's weak-form program on operators fitted from the shipped dataset
   (``datasets/velocity-robot.zarr``; generator EDMD, see :mod:`estimation`);
-* ``densnav-model``: the same program on the analytic generators of the robot;
-* ``densnav-concentrated``: the same data-driven operators, the program on the
+* ``paper-model``: the same program on the analytic generators of the robot;
+* ``paper-concentrated``: the same data-driven operators, the program on the
   multi-resolution RBF dictionary (:func:`synthesis.concentration.synthesize_concentrated`);
-* ``densnav-absorbing``: the same data-driven operators, stabilisation mechanism (a) of
+* ``paper-absorbing``: the same data-driven operators, stabilisation mechanism (a) of
   :mod:`synthesis.stabilization` (absorbing ball + Rantzer multiplier eps = 0.01); 2-D velocity
-  robot with K = 1 single-rate objectives only (by default densnav-absorbing skips problems
-  with unsafe sets and densnav-concentrated K > 1 weights: :data:`RESTRICTED_BY_DEFAULT`);
+  robot with K = 1 single-rate objectives only (by default paper-absorbing skips problems
+  with unsafe sets and paper-concentrated K > 1 weights: :data:`RESTRICTED_BY_DEFAULT`);
 * ``proportional``, ``potential-field``, ``density-feedback``: :mod:`synthesis.baselines`;
 * ``proportional-barrier``: the proportional baseline behind the barrier filter;
 * ``reference``: the per-initial-condition open-loop optimum of :mod:`synthesis.reference`.
 
-On problems with hard unsafe sets densnav's controllers run behind the control-barrier filter
-of :mod:`synthesis.safety` (:func:`with_barrier`).
+On problems with hard unsafe sets the paper program's controllers run behind the
+control-barrier filter of :mod:`synthesis.safety` (:func:`with_barrier`): that program keeps
+rho = 0 only at collocation points.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ from synthesis.synthesizer import synthesize_paper
 
 def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
                 opts: dict[str, Any] | None = None) -> MethodOutcome:
+    """The paper program on ``operators`` as a row (behind the barrier filter on hard sets)."""
+    return with_barrier(problem, _synthesize_paper(problem, operators, ctx, method, opts))
+
+
+def _synthesize_paper(problem: Any, operators: Any, ctx: BenchContext, method: str,
+                      opts: dict[str, Any] | None = None) -> MethodOutcome:
     opts = ctx.options(method) if opts is None else dict(opts)
     if ctx.settings.dictionary is not None:
         opts.setdefault("dictionary", ctx.settings.dictionary)
@@ -63,9 +71,9 @@ def _synthesize(problem: Any, operators: Any, ctx: BenchContext, method: str,
     )
 
 
-@register_method("densnav-model")
-def _densnav_model(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
-    return _synthesize(problem, analytic_operators(problem), ctx, "densnav-model")
+@register_method("paper-model")
+def _paper_model(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+    return _synthesize(problem, analytic_operators(problem), ctx, "paper-model")
 
 
 def fitted_operators(dataset: str, ctx: BenchContext | None = None,
@@ -95,9 +103,9 @@ def fitted_operators(dataset: str, ctx: BenchContext | None = None,
     return out
 
 
-@register_method("densnav-data")
-def _densnav_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
-    opts = ctx.options("densnav-data")
+@register_method("paper")
+def _paper_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+    opts = ctx.options("paper")
     dataset = opts.pop("dataset", ctx.settings.dataset)
     if not Path(dataset).exists():
         return MethodOutcome(status=f"n/a: dataset {dataset} not found")
@@ -110,12 +118,12 @@ def _densnav_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutc
             status=f"n/a: dataset robot {robot!r} (n={ops.n_dims}) is not the problem's robot "
             f"{problem.robot!r} (n={problem.box.n})"
         )
-    out = _synthesize(problem, ops, ctx, "densnav-data", opts)
+    out = _synthesize(problem, ops, ctx, "paper", opts)
     out.info["fit_seconds"] = fit_seconds
     return out
 
 
-def _data_operators(problem: Any, ctx: BenchContext,
+def data_operators(problem: Any, ctx: BenchContext,
                     opts: dict[str, Any]) -> tuple[Any, str]:
     """Fitted operators of the shipped dataset for ``problem`` (the densnav-data fit), or
     ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
@@ -129,7 +137,7 @@ def _data_operators(problem: Any, ctx: BenchContext,
     return ops, "ok"
 
 
-def _one_line(exc: Exception) -> str:
+def one_line(exc: Exception) -> str:
     text = str(exc).strip().splitlines()
     line = text[0] if text else ""
     return line if isinstance(exc, DensnavError) else f"{type(exc).__name__}: {line}"
@@ -159,10 +167,10 @@ def _skip_slow(problem: Any, opts: dict[str, Any], *, unsafe: bool, higher_order
     return None
 
 
-@register_method("densnav-concentrated")
-def _densnav_concentrated(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+@register_method("paper-concentrated")
+def _paper_concentrated(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
     """Data-driven program on the concentrated multi-resolution RBF dictionary (opt)."""
-    opts = ctx.options("densnav-concentrated")
+    opts = ctx.options("paper-concentrated")
     if problem.box.n != 2:
         return MethodOutcome(status=f"n/a: the concentrated RBF dictionary is built for 2-D "
                                     f"states (n={problem.box.n})")
@@ -173,11 +181,11 @@ def _densnav_concentrated(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Me
                         lambda ops: synthesize_concentrated(problem, ops, **opts))
 
 
-@register_method("densnav-absorbing")
-def _densnav_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
+@register_method("paper-absorbing")
+def _paper_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
     """Data-driven stabilising synthesis, mechanism (a) defaults (absorbing ball r = 0.3,
     Rantzer multiplier eps = 0.01)."""
-    opts = ctx.options("densnav-absorbing")
+    opts = ctx.options("paper-absorbing")
     if problem.box.n != 2 or problem.robot_kind.order != 1:
         return MethodOutcome(status=f"n/a: mechanism (a) needs the 2-D velocity robot "
                                     f"(robot {problem.robot!r}, n={problem.box.n})")
@@ -201,17 +209,17 @@ def _data_driven(problem: Any, ctx: BenchContext, opts: dict[str, Any], run: Any
                  not_applicable: str | None = None) -> MethodOutcome:
     """``run(operators)`` on the shipped dataset's fitted operators, as a row: a failure is the
     row's status ("n/a" when its message starts with ``not_applicable``), never a crash."""
-    ops, why = _data_operators(problem, ctx, opts)
+    ops, why = data_operators(problem, ctx, opts)
     if ops is None:
         return MethodOutcome(status=why)
     t0 = time.perf_counter()
     try:
         res = run(ops)
     except Exception as exc:  # noqa: BLE001 - a failed method is a row, never a crashed suite
-        reason = _one_line(exc)
+        reason = one_line(exc)
         kind = "n/a" if not_applicable and reason.startswith(not_applicable) else "failed"
         return MethodOutcome(status=f"{kind}: {reason}", solve_seconds=time.perf_counter() - t0)
-    return _stabilized_outcome(res, time.perf_counter() - t0)
+    return with_barrier(problem, _stabilized_outcome(res, time.perf_counter() - t0))
 
 
 def _baseline_builder(name: str) -> MethodBuilder:
@@ -236,9 +244,9 @@ def _hard_velocity_problem(problem: Any) -> bool:
 
 
 def with_barrier(problem: Any, outcome: MethodOutcome) -> MethodOutcome:
-    """densnav's controllers on problems with hard unsafe sets run behind the control-barrier
-    filter of :mod:`synthesis.safety` (the program guarantees hard safety only at collocation
-    points); the table row says so in ``info["safety_filter"]``."""
+    """The paper program's controllers on problems with hard unsafe sets run behind the
+    control-barrier filter of :mod:`synthesis.safety` (the program guarantees hard safety only
+    at collocation points); the table row says so in ``info["safety_filter"]``."""
     if outcome.status != "ok" or outcome.policy is None or not _hard_velocity_problem(problem):
         return outcome
     filt = BarrierFilter(outcome.policy, problem)
@@ -250,8 +258,8 @@ def with_barrier(problem: Any, outcome: MethodOutcome) -> MethodOutcome:
 
 @register_method("proportional-barrier")
 def _proportional_barrier(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
-    """The proportional baseline behind the same barrier filter densnav uses on hard obstacles
-    (so the table separates what the filter does from what the density program does)."""
+    """The proportional baseline behind the same barrier filter the paper program uses on hard
+    obstacles (so the table separates what the filter does from what the program does)."""
     if not _hard_velocity_problem(problem):
         return MethodOutcome(status="n/a: no hard unsafe set (identical to proportional)")
     t0 = time.perf_counter()
@@ -263,16 +271,19 @@ def _proportional_barrier(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Me
 
 @register_method("reference")
 def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome:
-    """Open-loop optimum per initial state (infinite horizon, like eval's tail-corrected J)."""
+    """Open-loop optimum per initial state (infinite horizon, like eval's tail-corrected J),
+    started from every baseline's trajectory and from every admissible closed-loop policy the
+    suite evaluated before it on this problem (the runner runs the reference last)."""
     n_ref = min(ctx.settings.n_reference or X0.shape[0], X0.shape[0])
     t0 = time.perf_counter()
     kwargs: dict[str, Any] = {"horizon": None, **ctx.options("reference")}
     if problem.robot_kind.order != 1:
         kwargs.setdefault("fields_fn", analytic_operators(problem).fields)
-    if "start_policies" not in kwargs:  # the reference starts from every baseline's trajectory
+    if "start_policies" not in kwargs:  # from every baseline's and admissible method's path
         kwargs["start_policies"] = [make_baseline(b, problem, **ctx.options(b))
                                     for b in ("proportional", "potential-field",
                                               "density-feedback")]
+        kwargs["start_policies"] += list(ctx.cache.get(("reference_starts", problem.name), []))
     try:
         J = np.asarray(reference_objective(problem, X0[:n_ref], **kwargs), dtype=float)
     except DensnavError as exc:

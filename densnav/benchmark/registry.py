@@ -19,10 +19,11 @@ from densnav.paths import repo_root
 SUITE_DIR = repo_root() / "synthesis" / "problems" / "suite"
 DEFAULT_DATASET = repo_root() / "datasets" / "velocity-robot.zarr"
 DEFAULT_METHODS = (
-    "densnav-data",
+    "densnav",
     "densnav-model",
-    "densnav-concentrated",
-    "densnav-absorbing",
+    "densnav-fine",
+    "paper",
+    "paper-absorbing",
     "proportional",
     "potential-field",
     "density-feedback",
@@ -31,9 +32,9 @@ DEFAULT_METHODS = (
 )
 # methods restricted by default to the problems where they are fast, unless
 # method_options[m]["all_problems"] is True (`densnav bench --all-problems`); measured:
-# densnav-absorbing takes 37 s to an infeasible program on disk-hard (skips unsafe sets),
-# densnav-concentrated > 90 s on two-targets (skips K > 1 weights; 9-19 s elsewhere)
-RESTRICTED_BY_DEFAULT = ("densnav-absorbing", "densnav-concentrated")
+# paper-absorbing takes 37 s to an infeasible program on disk-hard (skips unsafe sets),
+# paper-concentrated > 90 s on two-targets (skips K > 1 weights; 9-19 s elsewhere)
+RESTRICTED_BY_DEFAULT = ("paper-absorbing", "paper-concentrated")
 # columns of the table whose values are wall-clock times (excluded from reproducibility checks)
 TIMING_KEYS = ("solve_seconds", "eval_seconds")
 
@@ -56,9 +57,12 @@ class SuiteSettings:
     backend
         ``"mujoco"`` or ``"rk4"``.
     dataset
-        Trajectory dataset for ``densnav-data``.
+        Trajectory dataset for the data-driven methods (``densnav``, ``paper``...).
     dictionary
-        Synthesis dictionary spec; None: the problem's ``[synthesis]`` default.
+        The paper program's dictionary spec; None: the problem's ``[synthesis]`` default.
+    cells
+        The chain program's cells per axis; None: the problem's ``[synthesis] cells``, else
+        the default for its dimension (``densnav-fine`` doubles it).
     n_figure
         Trajectories drawn per method in the figures.
     """
@@ -71,6 +75,7 @@ class SuiteSettings:
     backend: str = "mujoco"
     dataset: str = str(DEFAULT_DATASET)
     dictionary: str | None = None
+    cells: int | None = None
     n_figure: int = 25
     quiet: bool = False
     method_options: dict[str, dict[str, Any]] = field(default_factory=dict)

@@ -33,13 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="suite problem names or problem TOML files (default: the whole suite in "
                         "synthesis/problems/suite)")
     p.add_argument("--methods", nargs="+", metavar="M", default=list(DEFAULT_METHODS),
-                   help=f"methods to run (default: {' '.join(DEFAULT_METHODS)}); "
-                        "densnav-concentrated and densnav-absorbing use the shipped dataset's "
-                        "fitted operators (2-D velocity robot, else an n/a row); "
-                        "densnav-absorbing also needs K = 1 weights; by default "
-                        "densnav-absorbing skips problems with unsafe sets and "
-                        "densnav-concentrated skips K > 1 weights (slow there; see "
-                        "--all-problems)")
+                   help=f"methods to run (default: {' '.join(DEFAULT_METHODS)}); also "
+                        "paper-model and paper-concentrated. densnav, densnav-fine and the "
+                        "paper methods use the shipped dataset's fitted operators (else an n/a "
+                        "row); paper-absorbing needs K = 1 weights; by default paper-absorbing "
+                        "skips problems with unsafe sets and paper-concentrated K > 1 weights "
+                        "(slow there; see --all-problems)")
     p.add_argument("--rollouts", type=int, default=d.n_rollouts,
                    help=f"samples of delta_0 per problem, shared by all methods (default "
                         f"{d.n_rollouts})")
@@ -54,17 +53,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("mujoco", "rk4"), default=d.backend,
                    help="closed-loop evaluation: MuJoCo (default) or model-based RK4")
     p.add_argument("--dataset", default=d.dataset,
-                   help="trajectory dataset for densnav-data (default the shipped "
+                   help="trajectory dataset for the data-driven methods (default the shipped "
                         "datasets/velocity-robot.zarr)")
+    p.add_argument("--cells", type=int, default=None,
+                   help="cells per axis of densnav's chain program (default: each problem's "
+                        "[synthesis] cells, else 128 in 2-D; densnav-fine doubles it)")
     p.add_argument("--dictionary", default=None,
-                   help="synthesis dictionary spec for densnav-data and densnav-model "
-                        "(default: each problem's [synthesis] dictionary)")
+                   help="the paper program's dictionary spec (default: each problem's "
+                        "[synthesis] dictionary)")
     p.add_argument("--out", default=None,
                    help="output folder (default runs/bench-<UTC time>)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the delta_0 samples")
     p.add_argument("--all-problems", action="store_true",
-                   help="also run densnav-absorbing on problems with unsafe sets (~40 s each; "
-                        "infeasible on disk-hard) and densnav-concentrated on K > 1 weights "
+                   help="also run paper-absorbing on problems with unsafe sets (~40 s each; "
+                        "infeasible on disk-hard) and paper-concentrated on K > 1 weights "
                         "(> 90 s on two-targets)")
     p.add_argument("--no-figures", action="store_true", help="skip the per-problem figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -80,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     settings = SuiteSettings(
         n_rollouts=args.rollouts, n_reference=args.reference_rollouts or None, seed=args.seed,
         horizon=args.horizon, control_dt=args.control_dt, backend=args.backend,
-        dataset=args.dataset, dictionary=args.dictionary, quiet=args.quiet,
+        dataset=args.dataset, dictionary=args.dictionary, cells=args.cells, quiet=args.quiet,
         method_options={m: {"all_problems": True} for m in RESTRICTED_BY_DEFAULT}
         if args.all_problems else {},
     )
