@@ -41,6 +41,11 @@ METRIC_KEYS: dict[str, str] = {
     "control_dt": "control period (s), zero-order hold",
     "physics_timestep": "MuJoCo timestep used (s)",
     "substeps": "physics steps per control period",
+    "physics_exact_at_control_dt": "whether one physics step per control period was measured "
+    "exact for this robot (sim.batched.physics_resolution; null when the caller set the "
+    "resolution); if not, the physics runs at the robot's own MJCF timestep",
+    "physics_resolution": "why the physics runs at physics_timestep (the probe's measured "
+    "deviations, or the caller's choice)",
     "seed": "seed of the initial-state sampling",
     "initial_mass": "int delta_0 dx (the objective is mass x mean per-rollout value)",
     "objective_mc": "Monte-Carlo objective: truncated integral + frozen-state tail estimate",
@@ -415,6 +420,7 @@ def compute_metrics(
     def stderr(v: np.ndarray) -> float:
         return float(np.std(v, ddof=1) / sqrtR) if R > 1 else float("nan")
 
+    physics = (getattr(rollouts, "settings", None) or {}).get("physics") or {}
     trunc, tail = trajectory_objective(problem, t, X)
     total = trunc + tail
     tail_bound = float(np.sum(basis_max_abs(problem) * weight_tail_abs_bounds(problem, T)))
@@ -425,6 +431,8 @@ def compute_metrics(
         "control_dt": dt,
         "physics_timestep": float(rollouts.timestep),
         "substeps": int(rollouts.substeps),
+        "physics_exact_at_control_dt": physics.get("exact_at_control_dt"),
+        "physics_resolution": physics.get("reason"),
         "seed": seed,
         "initial_mass": mass,
         "objective_mc": mass * float(np.mean(total)),

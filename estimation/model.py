@@ -28,7 +28,7 @@ from densnav_data.provenance import provenance as make_provenance
 from estimation.diagnostics import quadrature_nodes
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from estimation.duality import ProjectedOperators, pf_generators, weak_form_matrices
-from estimation.operators import ANALYTIC_MODELS, GeneratorOperators, VectorFieldOperators
+from estimation.operators import GeneratorOperators, VectorFieldOperators, analytic_model
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.statistics import SufficientStatistics
 
@@ -195,10 +195,10 @@ def jsonable(obj: Any) -> Any:
 
 
 def load_operators(model: str, mode: str = "fields") -> GeneratorOperators:
-    """Operators from ``'analytic:single-integrator'`` / ``'analytic:double-integrator'`` or from
-    an operator-model file (``mode`` ``"fields"`` or ``"projected"``)."""
-    if model in ANALYTIC_MODELS:
-        return ANALYTIC_MODELS[model]()
+    """Operators from an analytic model (``'analytic:single-integrator'``,
+    ``'analytic:double-integrator'``, ``'analytic:flow-vortex'``, ``'analytic:flow-SPEC'``; see
+    :func:`estimation.operators.analytic_model`) or from an operator-model file (``mode``
+    ``"fields"`` or ``"projected"``)."""
     if model.startswith("analytic:"):
-        raise DensnavError(f"unknown analytic model {model!r}; known: {sorted(ANALYTIC_MODELS)}")
+        return analytic_model(model)
     return OperatorModel.load(model).operators(mode)

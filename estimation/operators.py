@@ -20,6 +20,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from densnav_data.flows import FlowField, River, Vortex, flow_from_dict, parse_flow
 from estimation.dictionaries import Dictionary
 from estimation.quadrature import Quadrature
 
@@ -114,7 +115,71 @@ def double_integrator(
     return VectorFieldOperators(fields, 2 * n_pos, n_pos, name="analytic:double-integrator")
 
 
+def flow_operators(field: FlowField) -> VectorFieldOperators:
+    """The robot in a flow, ``x' = w(x) + u``: f_0 = w (the current), f_j = e_j (2-D)."""
+
+    def fields(X: np.ndarray) -> np.ndarray:
+        F = np.zeros((X.shape[0], 3, 2))
+        F[:, 0, :] = field.velocity(X)
+        F[:, 1:, :] = np.eye(2)
+        return F
+
+    return VectorFieldOperators(fields, 2, 2, name=f"analytic:flow-{field.spec}")
+
+
 ANALYTIC_MODELS: dict[str, Callable[[], VectorFieldOperators]] = {
     "analytic:single-integrator": single_integrator,
     "analytic:double-integrator": double_integrator,
+    "analytic:flow-vortex": lambda: flow_operators(Vortex()),
+    "analytic:flow-river": lambda: flow_operators(River()),
 }
+
+
+FLOW_PREFIX = "analytic:flow-"
+
+
+def analytic_model(name: str) -> VectorFieldOperators:
+    """An analytic model by name: a key of :data:`ANALYTIC_MODELS`, or
+    ``analytic:flow-SPEC`` for any current (``SPEC`` as in :func:`densnav_data.flows.parse_flow`,
+    e.g. ``analytic:flow-vortex:strength=1.5,core=0.4``).
+
+    Raises
+    ------
+    DensnavError
+        An unknown name or a bad flow spec.
+    """
+    if name in ANALYTIC_MODELS:
+        return ANALYTIC_MODELS[name]()
+    if name.startswith(FLOW_PREFIX):
+        return flow_operators(parse_flow(name[len(FLOW_PREFIX):]))
+    raise DensnavError(
+        f"unknown analytic model {name!r}; known: {sorted(ANALYTIC_MODELS)} or "
+        f"{FLOW_PREFIX}SPEC"
+    )
+
+
+def analytic_for_robot(robot: dict | None) -> VectorFieldOperators | None:
+    """The analytic model of a robot from its description (``Robot.describe()``, as recorded in
+    a dataset's ``robot`` attribute), or None when there is none.
+
+    * a velocity servo (``time_constant`` set) without a current: the single integrator;
+    * with a current (``flow``): :func:`flow_operators` of the recorded field;
+    * a force-actuated full-state robot with equal damping and inertia on both axes and unit
+      gears: the damped double integrator ``q'' = (u - d q') / (mass + armature)``.
+    """
+    if not robot or np.any(np.asarray(robot.get("actuator_gear") or [1.0]) != 1.0):
+        return None
+    if robot.get("flow"):
+        return flow_operators(flow_from_dict(robot["flow"]))
+    if robot.get("time_constant") is not None and robot.get("state_kind") == "position":
+        return single_integrator(2)
+    if robot.get("state_kind") != "full" or robot.get("mass") is None:
+        return None
+    damping = np.asarray(robot.get("dof_damping") or [], dtype=float)
+    armature = np.asarray(robot.get("dof_armature") or [0.0] * damping.size, dtype=float)
+    if damping.size == 0 or np.ptp(damping) > 0 or np.ptp(armature) > 0:
+        return None
+    inertia = float(robot["mass"]) + float(armature[0])
+    ops = double_integrator(damping.size, damping=float(damping[0]), mass=inertia)
+    ops.name = f"analytic:double-integrator(damping={damping[0]:g},mass={inertia:g})"
+    return ops

@@ -11,6 +11,18 @@ states, call the policy, scatter the R controls.
 ``Attach`` cost in MuJoCo grows with the size of the parent spec, so the copies are attached in
 two levels (groups of about sqrt(R) copies, then the groups), which builds 1,000 copies in well
 under a second.
+
+A robot in a flow advances one physics step at a time, the current's force on every copy
+recomputed in between (:class:`sim.flow.FlowForcing`, vectorised over the R copies).
+
+Physics resolution (:func:`physics_resolution`). Unless told otherwise the loop runs at the
+robot's own MJCF timestep; one physics step per control period is used only where a probe
+measures it exact: 8 open-loop rollouts of 10 periods (inputs uniform in the ctrlrange) at one
+step per period and at the robot's timestep are compared with a 4x finer reference, and one
+step per period is exact when its deviation is at most max(1e-6, 2 x the robot timestep's)
+relative to the domain width. Measured at the 0.1 s control period: velocity robot 9.6e-8 (its
+own timestep 6.2e-15): exact, 1 step; force robot 1.9e-2 (7.7e-4): 20 steps; flow robot
+(vortex) 1.1e-3 (2.8e-6): 20 steps.
 """
 
 from __future__ import annotations
@@ -25,6 +37,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from densnav_data.errors import DensnavError
+from sim.flow import FlowForcing
 
 Policy = Callable[[np.ndarray, float], np.ndarray]
 
@@ -236,6 +249,25 @@ class BatchedRobot:
         """Controls U (R, m) of the copies."""
         self.data.ctrl[self.ctrl_idx] = U
 
+    def positions(self) -> np.ndarray:
+        """Joint positions (R, nq) of the copies."""
+        return self.data.qpos[self.qpos_idx]
+
+    def set_forces(self, F: np.ndarray) -> None:
+        """Applied generalized forces F (R, nv) of the copies (``qfrc_applied``)."""
+        self.data.qfrc_applied[self.qvel_idx] = F
+
+    def advance(self, U: np.ndarray, substeps: int, forcing: FlowForcing | None) -> None:
+        """One control period: hold U (R, m) for ``substeps`` physics steps; with a current,
+        its force is recomputed before every step."""
+        self.set_controls(U)
+        if forcing is None:
+            self.step(substeps)
+            return
+        for _ in range(int(substeps)):
+            self.set_forces(forcing.qfrc(self.positions(), U, self.timestep))
+            self.step(1)
+
     def step(self, nstep: int) -> None:
         """Advance all copies by ``nstep`` physics steps."""
         mujoco.mj_step(self.model, self.data, nstep=int(nstep))
@@ -251,21 +283,115 @@ def resolve_substeps(control_dt: float, timestep: float) -> tuple[int, float]:
     return substeps, control_dt / substeps
 
 
-def auto_substeps(robot, control_dt: float) -> int:
-    """Physics steps per control period chosen for accuracy at the lowest cost.
+EXACT_TOLERANCE = 1e-6  # deviation (relative to the domain width) that counts as exact
+_PROBE = {"rollouts": 8, "periods": 10, "refine": 4, "seed": 0}
+_RESOLUTIONS: dict[tuple, PhysicsResolution] = {}
 
-    A stiff velocity servo (time constant tau = mass / kv well under the control period)
-    integrated by ``implicitfast`` is unconditionally stable, and one implicit step per period
-    reproduces the exact servo lag to O(tau^2 / dt) (qvel relaxes to u within the period):
-    1 step. Anything else (force robots, other integrators) keeps the robot's own timestep.
+
+@dataclass(frozen=True)
+class PhysicsResolution:
+    """How the closed loop resolves the physics, and why (recorded in metrics.json).
+
+    Attributes
+    ----------
+    substeps, timestep
+        Physics steps per control period and the timestep they make.
+    exact_at_control_dt
+        Whether one physics step per control period was measured exact (None: not measured,
+        the caller chose the resolution).
+    error_at_control_dt, error_at_robot_timestep
+        Probe deviations from the refined reference, relative to the domain width.
+    reason
+        One line saying why.
     """
-    tau = getattr(robot, "time_constant", None)
-    implicit = int(robot.model.opt.integrator) in (
-        int(mujoco.mjtIntegrator.mjINT_IMPLICIT), int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
-    )
-    if tau is not None and implicit and tau <= 0.01 * control_dt:
-        return 1
-    return resolve_substeps(control_dt, robot.timestep)[0]
+
+    substeps: int
+    timestep: float
+    exact_at_control_dt: bool | None
+    error_at_control_dt: float | None
+    error_at_robot_timestep: float | None
+    reason: str
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _probe(robot, control_dt: float, substeps: list[int]) -> list[np.ndarray]:
+    """Open-loop probe rollouts (R, K + 1, n) at each physics resolution in ``substeps``."""
+    rng = np.random.default_rng(_PROBE["seed"])
+    R, K = _PROBE["rollouts"], _PROBE["periods"]
+    X0 = robot.box.sample(rng, R)
+    lo, hi = robot.u_min, robot.u_max
+    lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
+    U = lo + rng.random((K, R, robot.n_inputs)) * (hi - lo)
+    forcing = FlowForcing.for_robot(robot) if robot.flow is not None else None
+    out = []
+    for s in substeps:
+        batch = BatchedRobot(robot, R, timestep=control_dt / s)
+        batch.set_states(X0)
+        X = [batch.states()]
+        for k in range(K):
+            batch.advance(U[k], s, forcing)
+            X.append(batch.states())
+        out.append(np.stack(X, axis=1))
+    return out
+
+
+def physics_resolution(robot, control_dt: float) -> PhysicsResolution:
+    """The robot's own timestep, unless one physics step per control period is measured exact
+    (see the module docstring; the probe runs once per robot model, current and period)."""
+    own, dt_own = resolve_substeps(control_dt, robot.timestep)
+    key = (robot.model_hash, getattr(robot.flow, "spec", None), robot.state_kind,
+           float(control_dt))
+    if key in _RESOLUTIONS:
+        return _RESOLUTIONS[key]
+    if own == 1:
+        res = PhysicsResolution(1, dt_own, True, 0.0, 0.0,
+                                "the control period is the robot's own timestep")
+    else:
+        one, mine, fine = _probe(robot, control_dt, [1, own, _PROBE["refine"] * own])
+        width = robot.box.widths
+        e1 = float(np.max(np.abs(one - fine) / width))
+        e_own = float(np.max(np.abs(mine - fine) / width))
+        exact = e1 <= max(EXACT_TOLERANCE, 2.0 * e_own)
+        if exact:
+            res = PhysicsResolution(
+                1, float(control_dt), True, e1, e_own,
+                f"one step per control period measured exact (deviation {e1:.1e} of the "
+                f"domain width, robot timestep {e_own:.1e})",
+            )
+        else:
+            res = PhysicsResolution(
+                own, dt_own, False, e1, e_own,
+                f"robot's own timestep: one step per control period deviates by {e1:.1e} of "
+                f"the domain width (robot timestep {e_own:.1e})",
+            )
+    _RESOLUTIONS[key] = res
+    return res
+
+
+def auto_substeps(robot, control_dt: float) -> int:
+    """Physics steps per control period: 1 where measured exact, else the robot's timestep
+    (:func:`physics_resolution`)."""
+    return physics_resolution(robot, control_dt).substeps
+
+
+def _given_resolution(control_dt: float, substeps: int | None, timestep: float | None,
+                      robot) -> PhysicsResolution:
+    """The resolution the caller asked for (``substeps`` first), or the measured default."""
+    if substeps is not None:
+        if int(substeps) < 1:
+            raise DensnavError(f"substeps must be >= 1, got {substeps}")
+        dt_phys = control_dt / int(substeps)
+        resolve_substeps(control_dt, dt_phys)
+        return PhysicsResolution(int(substeps), dt_phys, None, None, None,
+                                 f"{int(substeps)} substeps given by the caller")
+    if timestep is not None:
+        s, dt_phys = resolve_substeps(control_dt, float(timestep))
+        return PhysicsResolution(s, dt_phys, None, None, None,
+                                 f"timestep {float(timestep):g} s given by the caller")
+    resolve_substeps(control_dt, robot.timestep)
+    return physics_resolution(robot, control_dt)
 
 
 def _check_controls(U, R: int, m: int, t: float) -> np.ndarray:
@@ -311,8 +437,8 @@ def simulate_closed_loop(
         fills a control period.
     substeps
         Physics steps per control period (overrides ``timestep``: timestep = control_dt/substeps).
-        With neither given, :func:`auto_substeps` decides (1 for a stiff velocity servo with an
-        implicit integrator, else the robot's own timestep).
+        With neither given, :func:`physics_resolution` decides (the robot's own timestep unless
+        one step per period is measured exact); ``settings["physics"]`` records it and why.
 
     Returns
     -------
@@ -328,18 +454,11 @@ def simulate_closed_loop(
     if not (horizon > 0 and math.isfinite(horizon)):
         raise DensnavError(f"horizon must be a positive number, got {horizon}")
     control_dt = float(control_dt)
-    if substeps is not None:
-        if int(substeps) < 1:
-            raise DensnavError(f"substeps must be >= 1, got {substeps}")
-        substeps, dt_phys = int(substeps), control_dt / int(substeps)
-        resolve_substeps(control_dt, dt_phys)
-    elif timestep is not None:
-        substeps, dt_phys = resolve_substeps(control_dt, float(timestep))
-    else:
-        substeps = auto_substeps(robot, control_dt)
-        dt_phys = control_dt / substeps
+    resolution = _given_resolution(control_dt, substeps, timestep, robot)
+    substeps, dt_phys = resolution.substeps, resolution.timestep
     n_steps = max(1, round(float(horizon) / control_dt))
     R, n, m = X0.shape[0], robot.n_state, robot.n_inputs
+    forcing = FlowForcing.for_robot(robot) if robot.flow is not None else None
 
     batch = BatchedRobot(robot, R, timestep=dt_phys)
     batch.set_states(X0)
@@ -357,8 +476,7 @@ def simulate_closed_loop(
     for k in range(n_steps):
         Uk = _check_controls(policy(Xk, float(t[k])), R, m, float(t[k]))
         U[:, k] = Uk
-        batch.set_controls(Uk)
-        batch.step(substeps)
+        batch.advance(Uk, substeps, forcing)
         Xk = batch.states()
         if not np.isfinite(Xk).all():
             raise DensnavError(
@@ -377,7 +495,8 @@ def simulate_closed_loop(
         settings={
             "robot": robot.name, "model_hash": robot.model_hash, "n_rollouts": R,
             "horizon": float(n_steps * control_dt), "control_dt": control_dt,
-            "timestep": dt_phys, "substeps": substeps,
+            "timestep": dt_phys, "substeps": substeps, "physics": resolution.to_dict(),
+            "flow": None if robot.flow is None else robot.flow.spec,
         },
     )
 
@@ -399,13 +518,9 @@ def simulate_loop_reference(
     """
     X0 = np.atleast_2d(np.asarray(X0, dtype=float))
     control_dt = float(control_dt)
-    if substeps is not None:
-        substeps, dt_phys = int(substeps), control_dt / int(substeps)
-    elif timestep is not None:
-        substeps, dt_phys = resolve_substeps(control_dt, float(timestep))
-    else:
-        substeps = auto_substeps(robot, control_dt)
-        dt_phys = control_dt / substeps
+    resolution = _given_resolution(control_dt, substeps, timestep, robot)
+    substeps, dt_phys = resolution.substeps, resolution.timestep
+    forcing = FlowForcing.for_robot(robot) if robot.flow is not None else None
     n_steps = max(1, round(float(horizon) / control_dt))
     model = mujoco.MjModel.from_xml_string(robot.xml) if robot.path is None else (
         mujoco.MjModel.from_xml_path(str(robot.path))
@@ -429,6 +544,12 @@ def simulate_loop_reference(
             out[r, k] = x[0]
             if k == n_steps:
                 break
-            data.ctrl[:] = np.asarray(policy(x, k * control_dt), dtype=float)[0]
-            mujoco.mj_step(model, data, nstep=substeps)
+            u = np.asarray(policy(x, k * control_dt), dtype=float)[0]
+            data.ctrl[:] = u
+            if forcing is None:
+                mujoco.mj_step(model, data, nstep=substeps)
+                continue
+            for _ in range(substeps):
+                data.qfrc_applied[:] = forcing.qfrc(data.qpos[None], u[None], dt_phys)[0]
+                mujoco.mj_step(model, data)
     return out

@@ -12,6 +12,9 @@ thread. Episode ``k`` draws everything from its own RNG stream (``SeedSequence(s
 leaves the domain box is truncated before its first sample outside it (an episode whose first
 sample is already outside is dropped and counted). Ctrl-C (SIGINT) stops after the current batch
 and closes the store as a valid dataset (``status = "interrupted"``).
+
+A robot in a flow (``robot.flow``) is stepped one physics step per ``rollout`` call, the
+current's force recomputed between steps (:mod:`sim.flow`).
 """
 
 from __future__ import annotations
@@ -33,10 +36,14 @@ from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from densnav_data.provenance import provenance
 from sim.excitation import Excitation, InitialStates, episode_rngs
+from sim.flow import FLOW_CONTROL_SPEC, FlowForcing
 from sim.robots import Robot, load_robot
 
 DEFAULT_CONTROL_DT = 0.05
 DEFAULT_BATCH = 128
+FLOW_FORCING = (
+    "qfrc_applied = c w(q + h/2 (u + w(q))) set before every physics step h (sim.flow)"
+)
 
 
 def available_cores() -> int:
@@ -129,6 +136,44 @@ def prepare_batch(
         X0[i] = initial.sample(rng)
         U[i] = excitation.sample(rng, n_steps, control_dt)
     return X0, U
+
+
+def rollout_periods(
+    pool: mujoco.rollout.Rollout,
+    robot: Robot,
+    datas: list,
+    S0: np.ndarray,
+    U: np.ndarray,
+    substeps: int,
+) -> np.ndarray:
+    """Full states (count, n_steps, n_full) at the end of each control period.
+
+    Inputs ``U (count, n_steps, m)`` are held over ``substeps`` physics steps each. Without a
+    current: one ``rollout`` call for the whole batch. With ``robot.flow``: one call per physics
+    step, ``qfrc_applied`` recomputed in between by :class:`~sim.flow.FlowForcing`.
+    """
+    model = robot.model
+    warmstart = np.zeros((1, model.nv))
+    if robot.flow is None:
+        control = np.repeat(U, substeps, axis=1)
+        state, _ = pool.rollout(model, datas, S0, control, initial_warmstart=warmstart)
+        return state[:, substeps - 1 :: substeps, :]
+    forcing = FlowForcing.for_robot(robot)
+    qpos = robot.slices["qpos"]
+    count, n_steps, m = U.shape
+    out = np.empty((count, n_steps, S0.shape[1]))
+    control = np.empty((count, 1, m + model.nv))
+    step = np.empty((count, 1, S0.shape[1]))
+    S = S0
+    for k in range(n_steps):
+        control[:, 0, :m] = U[:, k]
+        for _ in range(substeps):
+            control[:, 0, m:] = forcing.qfrc(S[:, qpos], U[:, k], robot.timestep)
+            pool.rollout(model, datas, S, control, control_spec=FLOW_CONTROL_SPEC,
+                         initial_warmstart=warmstart, state=step)
+            S = step[:, 0].copy()
+        out[:, k] = S
+    return out
 
 
 def collect(
@@ -234,6 +279,7 @@ def collect(
             "control_hold": "zero_order",
             "xdot_source": xdot_source,
             "truncation": "episodes end before their first sample outside the domain",
+            "flow_forcing": None if robot.flow is None else FLOW_FORCING,
             "collection": settings,
             "provenance": provenance(**settings),
         },
@@ -241,7 +287,6 @@ def collect(
 
     model = robot.model
     datas = [mujoco.MjData(model) for _ in range(threads)]
-    warmstart = np.zeros((1, model.nv))
     n_trunc = n_drop = 0
     interrupted = False
     done = 0
@@ -257,9 +302,7 @@ def collect(
                     robot, excitation, initial, seed, done, count, n_steps, control_dt
                 )
                 S0 = robot.mj_from_state(X0)
-                control = np.repeat(U, substeps, axis=1)
-                state, _ = pool.rollout(model, datas, S0, control, initial_warmstart=warmstart)
-                S = state[:, substeps - 1 :: substeps, :]
+                S = rollout_periods(pool, robot, datas, S0, U, substeps)
                 X = robot.state_from_mj(S)
                 if robot.state_kind == "position":
                     Xdot = robot.qvel_from_mj(S)

@@ -11,6 +11,10 @@ Two state kinds:
   ``xdot = qvel``;
 * ``"full"`` (force-actuated robots, e.g. the built-in ``"force"``): ``x = (qpos, qvel)`` (4-D),
   ``xdot = (qvel, qacc)``.
+
+A velocity-servo robot may carry a current (:mod:`densnav_data.flows`): the built-in ``"flow"``
+(``"flow:river"``, ``"flow:vortex:strength=1.5"``...) or ``load_robot(..., flow=SPEC)``;
+:mod:`sim.flow` applies it in collection and in the closed loop, so that ``x' = w(x) + u``.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import mujoco
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from densnav_data.flows import FlowField, Vortex, parse_flow
 from densnav_data.geometry import Box
 
 #: Spec of the full state rows used by ``mujoco.rollout`` (initial_state and state output).
@@ -32,7 +37,9 @@ FULL_SPEC = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 BUILTIN = {
     "velocity": ("velocity_robot.xml", "position"),
     "force": ("force_robot.xml", "full"),
+    "flow": ("flow_robot.xml", "position"),
 }
+FLOW_PREFIX = "flow:"
 
 #: Default domain half-widths: positions in [-1, 1], velocities (full state) in [-2, 2].
 POSITION_HALF_WIDTH = 1.0
@@ -134,6 +141,7 @@ class Robot:
     state_kind: str
     box: Box
     path: Path | None = None
+    flow: FlowField | None = None
     _slices: dict[str, slice] = field(default_factory=dict, init=False, repr=False)
     _template: np.ndarray | None = field(default=None, init=False, repr=False)
 
@@ -149,6 +157,13 @@ class Robot:
             "qvel": state_component_slice(m, mujoco.mjtState.mjSTATE_QVEL),
         }
         self.box.check_dim(self.n_state, f"robot {self.name} box")
+        if self.flow is not None and (
+            self.state_kind != "position" or not _is_velocity_servo(self.model)
+        ):
+            raise DensnavError(
+                f"robot {self.name}: a current (flow {self.flow.spec}) needs a velocity-servo "
+                "robot with position state (the boat regulates its water-relative velocity)"
+            )
 
     # ----------------------------------------------------------------- description
     @property
@@ -234,6 +249,11 @@ class Robot:
             "time_constant": self.time_constant,
             "u_min": self.u_min.tolist(),
             "u_max": self.u_max.tolist(),
+            "mass": float(self.model.body_subtreemass[0]),
+            "dof_damping": self.model.dof_damping.tolist(),
+            "dof_armature": self.model.dof_armature.tolist(),
+            "actuator_gear": self.model.actuator_gear[:, 0].tolist(),
+            "flow": None if self.flow is None else self.flow.to_dict(),
         }
 
     # ----------------------------------------------------------------- state mapping
@@ -318,16 +338,25 @@ def _default_box(model: mujoco.MjModel, state_kind: str) -> Box:
     return Box(tuple(lo), tuple(hi))
 
 
-def load_robot(name_or_path: str | Path = "velocity", state_kind: str | None = None) -> Robot:
-    """Load a built-in robot (``"velocity"``, ``"force"``) or a user MJCF file.
+def load_robot(
+    name_or_path: str | Path = "velocity",
+    state_kind: str | None = None,
+    flow: str | FlowField | None = None,
+) -> Robot:
+    """Load a built-in robot (``"velocity"``, ``"force"``, ``"flow"``) or a user MJCF file.
 
     Parameters
     ----------
     name_or_path
         Built-in name or path to an MJCF file with two slide joints and two actuators.
+        ``"flow:SPEC"`` is the built-in boat in the current ``SPEC`` (:func:`parse_flow`);
+        plain ``"flow"`` is in the default vortex.
     state_kind
         ``"position"`` or ``"full"``; by default ``"position"`` for velocity-servo actuators and
         ``"full"`` otherwise.
+    flow
+        A current for a velocity-servo robot (a spec string or a field); overrides the one in
+        a ``"flow:SPEC"`` name.
 
     Returns
     -------
@@ -341,8 +370,13 @@ def load_robot(name_or_path: str | Path = "velocity", state_kind: str | None = N
     """
     key = str(name_or_path)
     path: Path | None = None
-    if key in BUILTIN:
-        filename, kind = BUILTIN[key]
+    base = "flow" if key.startswith(FLOW_PREFIX) else key
+    if base == "flow" and flow is None:
+        flow = parse_flow(key[len(FLOW_PREFIX):]) if key != "flow" else Vortex()
+    if isinstance(flow, str):
+        flow = parse_flow(flow)
+    if base in BUILTIN:
+        filename, kind = BUILTIN[base]
         xml = _builtin_xml(filename)
         where = f"built-in robot {key}"
     else:
@@ -371,5 +405,6 @@ def load_robot(name_or_path: str | Path = "velocity", state_kind: str | None = N
     if kind is None:
         kind = "position" if _is_velocity_servo(model) else "full"
     return Robot(
-        name=key, model=model, xml=xml, state_kind=kind, box=_default_box(model, kind), path=path
+        name=key, model=model, xml=xml, state_kind=kind, box=_default_box(model, kind), path=path,
+        flow=flow,
     )

@@ -113,3 +113,28 @@ def test_copy_count_and_timestep_recorded(velocity):
     assert res.substeps == 5 and res.timestep == pytest.approx(0.02)
     assert res.settings["n_rollouts"] == 2
     assert mujoco.mj_stateSize(velocity.model, mujoco.mjtState.mjSTATE_QPOS) == 2
+
+
+def test_physics_resolution_is_measured_per_robot():
+    """One physics step per control period only where measured exact. For the velocity servo
+    (implicitfast) one step per period offsets each period's displacement by
+    tau^2 / (tau + dt) |v_prev - u| <= 2 tau^2 / dt against the refined steps, at most K of them
+    over the probe's K periods; the force robot's implicit damping and the flow robot's
+    current are first-order in the step and are not exact."""
+    from sim.batched import _PROBE, EXACT_TOLERANCE, physics_resolution
+
+    dt = 0.1
+    vel = physics_resolution(load_robot("velocity"), dt)
+    tau = load_robot("velocity").time_constant
+    assert vel.substeps == 1 and vel.exact_at_control_dt is True
+    assert vel.error_at_control_dt <= _PROBE["periods"] * 2 * tau**2 / dt / 2.0  # width 2
+    for name in ("force", "flow", "flow:river"):
+        res = physics_resolution(load_robot(name), dt)
+        assert res.substeps == 20 and res.exact_at_control_dt is False, name
+        assert res.error_at_control_dt >= 10 * max(EXACT_TOLERANCE,
+                                                   2 * res.error_at_robot_timestep), name
+        assert "robot's own timestep" in res.reason
+    given = simulate_closed_loop(load_robot("force"), lambda X, t: np.zeros((2, 2)),
+                                 np.zeros((2, 4)), 0.2, dt, progress=False, substeps=1)
+    assert given.settings["physics"]["exact_at_control_dt"] is None
+    assert "given by the caller" in given.settings["physics"]["reason"]

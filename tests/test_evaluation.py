@@ -110,6 +110,10 @@ def test_metrics_json_roundtrip_and_table(tmp_path):
     assert doc["provenance"]["settings"]["seed"] == 0
     table = res.table()
     assert "objective_mc" in table and "n_rollouts" in table
+    # the velocity robot runs one physics step per period because it was measured exact
+    assert doc["metrics"]["physics_exact_at_control_dt"] is True
+    assert doc["metrics"]["substeps"] == 1 and "measured exact" in doc["keys"][
+        "physics_exact_at_control_dt"] + doc["metrics"]["physics_resolution"]
 
 
 def test_given_initial_states_are_used():
