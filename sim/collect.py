@@ -14,7 +14,8 @@ sample is already outside is dropped and counted). Ctrl-C (SIGINT) stops after t
 and closes the store as a valid dataset (``status = "interrupted"``).
 
 A robot in a flow (``robot.flow``) is stepped one physics step per ``rollout`` call, the
-current's force recomputed between steps (:mod:`sim.flow`).
+current's force recomputed between steps (:mod:`sim.flow`); a :class:`~sim.noise.NoiseModel`
+adds sensor noise to the logged rows and input noise to what the actuators receive.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from densnav_data.geometry import Box
 from densnav_data.provenance import provenance
 from sim.excitation import Excitation, InitialStates, episode_rngs
 from sim.flow import FLOW_CONTROL_SPEC, FlowForcing
+from sim.noise import NoiseModel
 from sim.robots import Robot, load_robot
 
 DEFAULT_CONTROL_DT = 0.05
@@ -192,6 +194,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     chunk_rows: int = CHUNK_ROWS,
+    noise: NoiseModel | None = None,
 ) -> CollectResult:
     """Collect ``n_episodes`` open-loop episodes of ``n_steps`` control periods into ``out``.
 
@@ -224,6 +227,9 @@ def collect(
         Show a tqdm progress bar.
     chunk_rows
         Rows per zarr chunk / writer buffer.
+    noise
+        Sensor and input noise (:class:`~sim.noise.NoiseModel`; default none), seeded by
+        ``seed`` per episode.
 
     Returns
     -------
@@ -247,6 +253,12 @@ def collect(
         raise DensnavError(f"excitation has {excitation.m} inputs, robot has {robot.n_inputs}")
     initial = InitialStates(box) if initial is None else initial
     initial.box.check_dim(robot.n_state, "initial states box")
+    noise = NoiseModel() if noise is None else noise
+    for name, std, width in (("x_std", noise.x_std, robot.n_state),
+                             ("xdot_std", noise.xdot_std, robot.n_state),
+                             ("u_std", noise.u_std, robot.n_inputs)):
+        if std is not None and len(std) != width:
+            raise DensnavError(f"noise: {name} has {len(std)} values, robot has {width} columns")
 
     settings = {
         "n_episodes": int(n_episodes),
@@ -278,7 +290,9 @@ def collect(
             "sampling": "end_of_hold",
             "control_hold": "zero_order",
             "xdot_source": xdot_source,
-            "truncation": "episodes end before their first sample outside the domain",
+            "truncation": "episodes end before their first sample outside the domain (of the "
+            "true state)",
+            "noise": noise.to_dict() if noise.active else None,
             "flow_forcing": None if robot.flow is None else FLOW_FORCING,
             "collection": settings,
             "provenance": provenance(**settings),
@@ -302,13 +316,14 @@ def collect(
                     robot, excitation, initial, seed, done, count, n_steps, control_dt
                 )
                 S0 = robot.mj_from_state(X0)
-                S = rollout_periods(pool, robot, datas, S0, U, substeps)
+                Ua = noise.applied_inputs(U, seed, done, robot.u_min, robot.u_max)
+                S = rollout_periods(pool, robot, datas, S0, Ua, substeps)
                 X = robot.state_from_mj(S)
                 if robot.state_kind == "position":
                     Xdot = robot.qvel_from_mj(S)
                 else:
                     Xdot = robot.xdot_from_mj(
-                        S.reshape(-1, S.shape[-1]), U.reshape(-1, U.shape[-1])
+                        S.reshape(-1, S.shape[-1]), Ua.reshape(-1, Ua.shape[-1])
                     ).reshape(X.shape)
                 inside = box.contains(X.reshape(-1, robot.n_state)).reshape(count, n_steps)
                 for i in range(count):
@@ -318,7 +333,8 @@ def collect(
                     if length == 0:
                         n_drop += 1
                         continue
-                    writer.append_episode(X[i, :length], U[i, :length], Xdot[i, :length])
+                    x, xd = noise.sensor(X[i, :length], Xdot[i, :length], seed, done + i)
+                    writer.append_episode(x, U[i, :length], xd)
                 done += count
                 bar.update(count)
                 if stop.requested and done < n_episodes:

@@ -12,6 +12,8 @@ examples:
   densnav collect data.zarr                                  # velocity robot, 100 x 200 steps
   densnav collect data.zarr --robot force --excitation ou --episodes 500 --steps 400
   densnav collect data.zarr --robot my_robot.xml --initial gaussian:0.5,0.5,0.2
+  densnav collect data.zarr --robot flow --flow river:speed=0.8   # the boat in a current
+  densnav collect data.zarr --noise-x 1% --noise-xdot 0.02 --noise-u 0.05   # noisy logs
   densnav collect logs.zarr --from-csv logs.csv --state-columns x,y --control-columns ux,uy \\
       --episode-column run --time-column t
   densnav collect logs.zarr --from-npz logs.npz --dt 0.05      # keys x, u [, xdot, episode, t]
@@ -60,8 +62,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--robot",
         default="velocity",
-        help="velocity (default, x' = u) | force (double integrator) | PATH to an MJCF "
+        help="velocity (default, x' = u) | force (double integrator) | flow (the velocity "
+        "robot in a current, x' = w(x) + u; flow:SPEC) | PATH to an MJCF "
         "with two slide joints and two actuators",
+    )
+    g.add_argument(
+        "--flow",
+        default=None,
+        help="current for a velocity-servo robot: vortex (default of --robot flow) | river | "
+        "KIND:name=value,.. e.g. vortex:strength=1.5,core=0.4 or river:speed=0.8,half_width=1",
     )
     g.add_argument(
         "--state-kind",
@@ -117,6 +126,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="rollout threads, one MjData each (default: all cores)",
     )
     g.add_argument("--batch", type=int, default=128, help="episodes per rollout batch (128)")
+    n = p.add_argument_group("noisy logs (seeded by --seed, recorded in the dataset)")
+    n.add_argument("--noise-x", metavar="STD",
+                   help="sensor noise on the logged x: S, S1,S2,.. (state units) or P%% of the "
+                        "domain width per column")
+    n.add_argument("--noise-xdot", metavar="STD",
+                   help="sensor noise on the logged xdot: S or S1,S2,.. (units of xdot)")
+    n.add_argument("--noise-u", metavar="STD",
+                   help="input noise: the actuators receive clip(u + e), e ~ N(0, S^2), the log "
+                        "holds u: S, S1,S2,.. or P%% of the ctrlrange width")
     i = p.add_argument_group("import your own logs (no MuJoCo needed)")
     src = i.add_mutually_exclusive_group()
     src.add_argument("--from-csv", metavar="FILE", help="import a CSV file with a header row")
@@ -202,10 +220,17 @@ def run(args: argparse.Namespace) -> int:
     from densnav_data.dataset import TrajectoryDataset
     from sim.collect import collect, default_excitation
     from sim.excitation import parse_initial
+    from sim.noise import NoiseModel, parse_std
     from sim.robots import load_robot
 
-    robot = load_robot(args.robot, state_kind=args.state_kind)
+    robot = load_robot(args.robot, state_kind=args.state_kind, flow=args.flow)
     box = _box(args, robot)
+    noise = NoiseModel.build(
+        robot.n_state, robot.n_inputs,
+        x_std=parse_std(args.noise_x, box.widths, "--noise-x"),
+        xdot_std=parse_std(args.noise_xdot, None, "--noise-xdot"),
+        u_std=parse_std(args.noise_u, robot.u_max - robot.u_min, "--noise-u"),
+    )
     excitation = default_excitation(robot, args.excitation, tau=args.ou_tau, std=args.ou_std)
     result = collect(
         args.out,
@@ -221,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
         batch=args.batch,
         overwrite=args.overwrite,
         progress=not args.quiet,
+        noise=noise,
     )
     if not args.quiet:
         print(TrajectoryDataset.open(result.path).summary())
