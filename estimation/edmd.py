@@ -3,7 +3,9 @@
 Convention (CONTRACT.md): ``L_j`` (D, D) with ``(grad psi_i . f_j)(x) ~ sum_k L_j[i, k] psi_k(x)``,
 i.e. in rows ``dPsi ~ Psi(X) @ L_j.T`` for the field f_j. ``generators_`` stacks (L_0, ..., L_m).
 Derivative data comes from the dataset's ``xdot`` (MuJoCo qvel) or from finite differences of x
-inside episodes (see :func:`finite_differences` for the ZOH-aware schemes).
+inside episodes (see :func:`finite_differences` for the ZOH-aware schemes), or, for a
+mechanical system logged by its positions only, from central differences of the positions
+(:mod:`estimation.positions`, ``derivatives="positions"``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
 from estimation.diagnostics import predict_dpsi
 from estimation.dictionaries import Dictionary, make_dictionary
+from estimation.positions import position_differences, position_split, positions_sampling
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
 
 if TYPE_CHECKING:
@@ -32,6 +35,7 @@ __all__ = [
     "dataset_chunks",
     "episode_ends_from_ids",
     "episode_mask",
+    "finite_difference_rows",
     "finite_differences",
     "pick_difference",
     "resolve_dictionary",
@@ -45,7 +49,7 @@ class IllConditionedWarning(UserWarning):
     """G (the regressor Gram matrix) is ill-conditioned; a ridge is suggested."""
 
 
-DERIVATIVES = ("xdot", "finite_difference", "auto")
+DERIVATIVES = ("xdot", "finite_difference", "auto", "positions")
 DIFFERENCES = ("auto", "backward", "forward", "central")
 
 
@@ -90,20 +94,25 @@ def finite_differences(
             f"no xdot and episodes too short for {scheme} finite differences: longest episode has "
             f"{longest} rows, need >= {need}"
         )
-    valid = np.ones(X.shape[0], dtype=bool)
+    k = finite_difference_rows(X.shape[0], ends, scheme)
     if scheme == "backward":
-        valid[starts] = False  # first row of every episode has no predecessor
-        k = np.flatnonzero(valid)
         Xs = 0.5 * (X[k] + X[k - 1])
         return Xs, U[k], (X[k] - X[k - 1]) / dt
     if scheme == "forward":
-        valid[ends - 1] = False  # last row of every episode has no successor
-        k = np.flatnonzero(valid)
         return 0.5 * (X[k] + X[k + 1]), U[k], (X[k + 1] - X[k]) / dt
-    valid[starts] = False
-    valid[ends - 1] = False
-    k = np.flatnonzero(valid)
     return X[k], 0.5 * (U[k] + U[k + 1]), (X[k + 1] - X[k - 1]) / (2.0 * dt)
+
+
+def finite_difference_rows(n_rows: int, episode_ends: np.ndarray, scheme: str) -> np.ndarray:
+    """The rows k the samples of :func:`finite_differences` sit at (its row semantics)."""
+    ends = np.asarray(episode_ends, dtype=np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    valid = np.ones(int(n_rows), dtype=bool)
+    if scheme in ("backward", "central"):
+        valid[starts] = False  # first row of every episode has no predecessor
+    if scheme in ("forward", "central"):
+        valid[ends - 1] = False  # last row of every episode has no successor
+    return np.flatnonzero(valid)
 
 
 def solve_generators(
@@ -327,7 +336,9 @@ class GeneratorEDMD:
         Fit L_0; False states the known structure "no drift" (L_0 = 0).
     derivatives
         ``"xdot"`` (use the given / logged derivatives), ``"finite_difference"`` (from x inside
-        episodes) or ``"auto"`` (xdot when present, else finite differences).
+        episodes), ``"auto"`` (xdot when present, else finite differences) or ``"positions"``
+        (a dictionary on (q, v): v and (v, q'') from central differences of the positions q,
+        the rows holding q or (q, v) of which only q is used; :mod:`estimation.positions`).
     difference
         Finite-difference scheme: ``"auto"`` (backward for ZOH end-of-hold logs, else central),
         ``"backward"`` or ``"central"`` (see :func:`finite_differences`).
@@ -393,7 +404,7 @@ class GeneratorEDMD:
         self._acc = StatisticsAccumulator(dictionary, n_inputs, method=self.method)
         self.method_ = self._acc.method
 
-    def _samples(
+    def samples(
         self,
         X: np.ndarray,
         U: np.ndarray,
@@ -401,16 +412,20 @@ class GeneratorEDMD:
         episode_ends: np.ndarray | None,
         dt: float | None,
         attrs: dict[str, Any] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str | None]:
-        """The regression samples, and the ``check`` argument of the accumulator's ``update``.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str | None, np.ndarray]:
+        """The regression samples of rows of whole episodes, the ``check`` argument of the
+        accumulator's ``update``, and the rows (K,) the samples sit at.
 
         Given xdot, the moment engine checks its sums for NaN/Inf after the fact instead of the
         rows (``check`` names the caller; the error is as informative, and a rejected update
         leaves the statistics intact). Otherwise the rows are checked here (``check`` None):
-        finite differences drop rows, and a bad dropped row must still fail."""
+        finite differences drop rows, and a bad dropped row must still fail. Needs
+        ``dictionary_`` (set by the fit methods)."""
+        who = "GeneratorEDMD"
+        if self.derivatives == "positions":
+            return self._position_samples(X, U, episode_ends, dt, attrs, who)
         use_fd = uses_finite_differences(self.derivatives, Xdot is not None)
         defer = not use_fd and self._acc is not None and self._acc.method == "moments"
-        who = "GeneratorEDMD"
         X, U, Xdot = check_samples(self.dictionary_, X, U, Xdot, who, finite=not defer)
         if not use_fd:
             if Xdot is None:
@@ -419,13 +434,37 @@ class GeneratorEDMD:
                     "derivatives='finite_difference' with dt and episode_ends)"
                 )
             self.derivatives_ = "xdot"
-            return X, U, Xdot, who if defer else None
+            return X, U, Xdot, who if defer else None, np.arange(X.shape[0])
         if dt is None:
             raise DensnavError("GeneratorEDMD: finite differences need dt")
         ends = np.asarray([X.shape[0]] if episode_ends is None else episode_ends, dtype=np.int64)
         scheme = pick_difference(attrs, self.difference)
         self.derivatives_ = scheme
-        return (*finite_differences(X, U, ends, float(dt), scheme), None)
+        rows = finite_difference_rows(X.shape[0], ends, scheme)
+        return (*finite_differences(X, U, ends, float(dt), scheme), None, rows)
+
+    def _position_samples(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        episode_ends: np.ndarray | None,
+        dt: float | None,
+        attrs: dict[str, Any] | None,
+        who: str,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, None, np.ndarray]:
+        Q = position_split(X, self.dictionary_.n_dims, who)
+        U = np.asarray(U, dtype=float)
+        if U.ndim != 2 or U.shape[0] != Q.shape[0]:
+            raise DensnavError(f"{who}: u must be (N, m) with N = {Q.shape[0]}, got {U.shape}")
+        check_finite("x", Q, who)
+        check_finite("u", U, who)
+        if dt is None:
+            raise DensnavError(f"{who}: positions-only derivatives need dt")
+        ends = np.asarray([Q.shape[0]] if episode_ends is None else episode_ends, dtype=np.int64)
+        sampling = positions_sampling(attrs)
+        self.derivatives_ = f"positions:{sampling}"
+        Xs, Us, Xd, rows = position_differences(Q, U, ends, float(dt), sampling)
+        return Xs, Us, Xd, None, rows
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(
@@ -470,7 +509,7 @@ class GeneratorEDMD:
         if getattr(self, "_acc", None) is None:
             U_arr = np.asarray(U)
             self._start(self.resolve_dictionary(), U_arr.shape[1] if U_arr.ndim == 2 else 0)
-        Xs, Us, Xd, check = self._samples(X, U, Xdot, episode_ends, dt, attrs)
+        Xs, Us, Xd, check, _ = self.samples(X, U, Xdot, episode_ends, dt, attrs)
         if Us.shape[1] != self._acc.n_inputs:
             raise DensnavError(
                 f"GeneratorEDMD: u has {Us.shape[1]} columns, earlier data had {self._acc.n_inputs}"
@@ -499,19 +538,31 @@ class GeneratorEDMD:
         dictionary = self.resolve_dictionary(dataset.box)
         self._start(dictionary, dataset.n_inputs)
         keep = episode_mask(episodes, dataset.n_episodes)
-        use_fd = uses_finite_differences(self.derivatives, dataset.has_xdot)
-        if not use_fd and not dataset.has_xdot:
+        for x, u, xd, ids in dataset_chunks(dataset, self.chunk_rows, keep, self.progress):
+            Xs, Us, Xd, check, _ = self.dataset_samples(dataset, x, u, xd, ids)
+            self._acc.update(Xs, Us, Xd, check=check)
+        return self._solve()
+
+    def dataset_samples(
+        self,
+        dataset: TrajectoryDataset,
+        x: np.ndarray,
+        u: np.ndarray,
+        xdot: np.ndarray | None,
+        ids: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str | None, np.ndarray]:
+        """:meth:`samples` of a block of whole episodes of ``dataset`` (rows with their episode
+        ids), with the logged xdot used or not as the ``derivatives`` setting says."""
+        use_xdot = self.derivatives != "positions" and not uses_finite_differences(
+            self.derivatives, dataset.has_xdot
+        )
+        if use_xdot and not dataset.has_xdot:
             raise DensnavError(
                 f"{getattr(dataset, 'path', 'dataset')}: has no xdot; use derivatives="
                 "'finite_difference' (or 'auto')"
             )
-        for x, u, xd, ids in dataset_chunks(dataset, self.chunk_rows, keep, self.progress):
-            Xs, Us, Xd, check = self._samples(
-                x, u, None if use_fd else xd, episode_ends_from_ids(ids), dataset.dt,
-                dataset.attrs,
-            )
-            self._acc.update(Xs, Us, Xd, check=check)
-        return self._solve()
+        return self.samples(x, u, xdot if use_xdot else None, episode_ends_from_ids(ids),
+                            dataset.dt, dataset.attrs)
 
     def fit_statistics(self, stats: SufficientStatistics, dictionary: Dictionary) -> GeneratorEDMD:
         """Solve from precomputed (e.g. distributed) statistics."""
