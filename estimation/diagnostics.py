@@ -1,14 +1,17 @@
 """Diagnostics of estimated generators: held-out derivative error, multi-step prediction of
-observables, spectrum, and the error against analytic generators."""
+observables, spectrum, the error against analytic generators and vector fields, and the
+coverage of the state box by the data."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
 
 from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
 from estimation.dictionaries import Dictionary
 from estimation.operators import ANALYTIC_MODELS, GeneratorOperators
 from estimation.quadrature import box_quadrature, gram_matrix
@@ -169,4 +172,72 @@ def servo_lag_bias(time_constant: float, timestep: float, dt: float) -> dict[str
         "steps_per_hold": steps,
         "xdot": float(r**steps),
         "backward": float(r * (1.0 - r**steps) / (steps * (1.0 - r))),
+    }
+
+
+#: Gauss nodes per axis of the field-error quadrature, by state dimension (the fields compared
+#: are smooth; 40^2 and 8^4 nodes resolve the shipped currents and double integrator).
+FIELD_ERROR_NODES = {1: 80, 2: 40, 3: 14, 4: 8}
+
+
+def field_error(
+    fields: Callable[[np.ndarray], np.ndarray],
+    reference: GeneratorOperators,
+    box: Box,
+    nodes: int | None = None,
+) -> dict[str, Any]:
+    """Relative RMS error over the box of estimated vector fields against reference fields.
+
+    ``per_field[j] = ||f_j_hat - f_j||_{L2(X)} / ||f_j||_{L2(X)}`` (Euclidean norm of the
+    vector at each point, integrated by Gauss-Legendre quadrature over the box, i.e. the RMS
+    over the box relative to the RMS of the true field); a true field that is zero (no drift) is
+    measured against the mean norm of the nonzero ones. ``max`` is the worst.
+
+    Parameters
+    ----------
+    fields
+        ``fields(X) -> (N, m+1, n)``, e.g. ``OperatorModel.fields``.
+    reference
+        Operators with a ``fields`` callable (a ``VectorFieldOperators``).
+    box
+        The box X.
+    nodes
+        Gauss nodes per axis (default :data:`FIELD_ERROR_NODES`).
+    """
+    quad = box_quadrature(box, nodes or FIELD_ERROR_NODES.get(box.n, 6))
+    F_hat = np.asarray(fields(quad.points))
+    F = np.asarray(reference.fields(quad.points))
+    if F_hat.shape != F.shape:
+        raise DensnavError(
+            f"field error: estimated fields have shape {F_hat.shape}, the reference "
+            f"{getattr(reference, 'name', '')} {F.shape}"
+        )
+    err = np.sqrt(quad.integrate(np.sum((F_hat - F) ** 2, axis=2)))
+    norms = np.sqrt(quad.integrate(np.sum(F**2, axis=2)))
+    ref = float(norms[norms > 0].mean()) if np.any(norms > 0) else 1.0
+    per = [float(e / (nrm if nrm > 0 else ref)) for e, nrm in zip(err, norms, strict=True)]
+    return {"reference": getattr(reference, "name", "reference"), "per_field": per,
+            "max": max(per), "norm": "RMS over the box of |f_hat - f| / RMS of |f|"}
+
+
+def coverage(X: np.ndarray, box: Box, bins: int = 6, min_count: int = 5) -> dict[str, Any]:
+    """How the samples X (N, n) fill the box: the fraction of the ``bins^n`` equal cells holding
+    at least one and at least ``min_count`` samples, and per axis the fraction of ``4 bins``
+    equal slabs that hold a sample and the sample range."""
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    lo, w = box.lo_array, box.widths
+    inside = box.contains(X)
+    idx = np.clip(((X[inside] - lo) / w * bins).astype(np.int64), 0, bins - 1)
+    counts = np.bincount(np.ravel_multi_index(idx.T, (bins,) * box.n), minlength=bins**box.n)
+    fine = 4 * bins
+    slabs = np.clip(((X[inside] - lo) / w * fine).astype(np.int64), 0, fine - 1)
+    return {
+        "bins": int(bins),
+        "cells": int(counts.size),
+        "occupied": float(np.mean(counts > 0)),
+        f"occupied_{min_count}": float(np.mean(counts >= min_count)),
+        "inside": float(np.mean(inside)) if len(X) else 0.0,
+        "axis_slabs_occupied": [float(np.unique(slabs[:, k]).size / fine) for k in range(box.n)],
+        "axis_range": [[float(X[:, k].min()), float(X[:, k].max())] for k in range(box.n)]
+        if len(X) else [],
     }

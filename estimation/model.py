@@ -13,6 +13,11 @@ merged with more data), a data summary, diagnostics and provenance.
   dictionary by quadrature (``VectorFieldOperators``). Synthesis dictionaries that are not
   closed under the generator (RBFs) cannot exploit a projection error this way.
 * ``"projected"``: ``W_j = L_j M``, valid only on the estimation dictionary.
+
+A model fitted with an episode bootstrap (``densnav fit --bootstrap B``) also holds the B
+replicates' field coefficients and multinomial counts (:class:`~estimation.bootstrap.Bootstrap`,
+arrays ``bootstrap_*``): ``model.replicate_operators()`` gives one ``GeneratorOperators`` per
+replicate for synthesis to solve the program per replicate.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 from densnav_data.artifact import read_artifact, write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance as make_provenance
+from estimation.bootstrap import Bootstrap
 from estimation.diagnostics import quadrature_nodes
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from estimation.duality import ProjectedOperators, pf_generators, weak_form_matrices
@@ -59,6 +65,8 @@ class OperatorModel:
         Optional sufficient statistics.
     data, diagnostics, settings
         JSON-able summaries recorded in the header.
+    bootstrap
+        Optional episode-bootstrap replicates (:class:`~estimation.bootstrap.Bootstrap`).
     """
 
     def __init__(
@@ -73,6 +81,7 @@ class OperatorModel:
         settings: dict[str, Any] | None = None,
         provenance: dict[str, Any] | None = None,
         path: str | None = None,
+        bootstrap: Bootstrap | None = None,
     ) -> None:
         self.dictionary = dictionary
         self.generators_ = np.asarray(generators, dtype=float)
@@ -87,6 +96,7 @@ class OperatorModel:
         self.settings = dict(settings or {})
         self.provenance = provenance or make_provenance(**self.settings)
         self.path = path
+        self.bootstrap = bootstrap
         D = dictionary.n_features
         if self.generators_.ndim != 3 or self.generators_.shape[1:] != (D, D):
             raise DensnavError(
@@ -139,12 +149,29 @@ class OperatorModel:
             return ProjectedOperators(self.generators_, self.dictionary, name=f"{name}:projected")
         raise DensnavError(f"operator model: mode must be one of {MODES}, got {mode!r}")
 
+    def replicate_operators(self) -> list[GeneratorOperators]:
+        """One fields-mode ``GeneratorOperators`` per bootstrap replicate.
+
+        Raises
+        ------
+        DensnavError
+            The model was fitted without ``--bootstrap``.
+        """
+        if self.bootstrap is None:
+            raise DensnavError(
+                f"operator model {self.path or self.dictionary.spec}: has no bootstrap "
+                "replicates (fit with --bootstrap B)"
+            )
+        return [self.bootstrap.operators(b) for b in range(self.bootstrap.n_replicates)]
+
     # -- persistence -------------------------------------------------------------------------
     def save(self, path: str | os.PathLike, overwrite: bool = True) -> str:
         """Write the artifact (``.npz``); returns the path."""
         arrays = {"generators": self.generators_, "fields": self.fields_, "gram": self.gram_}
         if self.statistics is not None:
             arrays |= self.statistics.to_arrays()
+        if self.bootstrap is not None:
+            arrays |= self.bootstrap.to_arrays()
         header = {
             "dictionary": self.dictionary.to_dict(),
             "dictionary_spec": self.dictionary.spec,
@@ -156,6 +183,11 @@ class OperatorModel:
             "diagnostics": jsonable(self.diagnostics),
             "settings": jsonable(self.settings),
             "provenance": jsonable(self.provenance),
+            "bootstrap": None if self.bootstrap is None else jsonable(
+                {"replicates": self.bootstrap.n_replicates, "seed": self.bootstrap.seed,
+                 "episodes": int(self.bootstrap.counts.shape[1]),
+                 "arrays": "bootstrap_fields (B, m+1, n, D), bootstrap_counts (B, E), "
+                           "bootstrap_episodes (E,), bootstrap_seed"}),
         }
         out = write_artifact(path, KIND, header, arrays, overwrite=overwrite)
         self.path = str(out)
@@ -173,9 +205,13 @@ class OperatorModel:
         stats = None
         if "stats_G" in art.arrays:
             stats = SufficientStatistics.from_arrays(art.arrays)
+        boot = None
+        if "bootstrap_fields" in art.arrays:
+            boot = Bootstrap.from_arrays(dictionary, art.arrays)
         return cls(dictionary, art.array("generators"), art.array("fields"), art.array("gram"),
                    statistics=stats, data=h.get("data"), diagnostics=h.get("diagnostics"),
-                   settings=h.get("settings"), provenance=h.get("provenance"), path=str(path))
+                   settings=h.get("settings"), provenance=h.get("provenance"), path=str(path),
+                   bootstrap=boot)
 
 
 def jsonable(obj: Any) -> Any:

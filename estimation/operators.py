@@ -169,6 +169,8 @@ def analytic_for_robot(robot: dict | None) -> VectorFieldOperators | None:
     """
     if not robot or np.any(np.asarray(robot.get("actuator_gear") or [1.0]) != 1.0):
         return None
+    if robot.get("name") == "velocity" and "state_kind" not in robot:  # a bare built-in name
+        return single_integrator(2)
     if robot.get("flow"):
         return flow_operators(flow_from_dict(robot["flow"]))
     if robot.get("time_constant") is not None and robot.get("state_kind") == "position":

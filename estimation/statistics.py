@@ -278,6 +278,39 @@ class _MomentEngine:
                 if a_tail is not None:
                     mom[r0:r1] += a_tail @ c_tail
 
+    def add_segment_moments(
+        self,
+        out: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        Xdot: np.ndarray,
+        ends: np.ndarray,
+        target: np.ndarray,
+    ) -> None:
+        """``out[target[k]] (Rf, nw) +=`` the moments of segment k, rows ``ends[k-1]:ends[k]``.
+
+        The same blocks and buffers as :meth:`add_moments`; each segment's part of a block is
+        one GEMM ``phi[:, a:b] @ w[a:b]`` (per-episode statistics for the episode bootstrap).
+        """
+        N = X.shape[0]
+        if N == 0:
+            return
+        ends = np.asarray(ends, dtype=np.int64)
+        starts = np.concatenate([[0], ends[:-1]])
+        step = -(-N // -(-N // self.rows))
+        for s in range(0, N, step):
+            r = min(step, N - s)
+            plan = self._plan(r)
+            self._tables(plan, X[s:s + r])
+            self._weights(plan, U[s:s + r], Xdot[s:s + r])
+            self._products(plan)
+            phi, w = self._buf[:, :r], plan.w_sample_major
+            for k in range(int(np.searchsorted(ends, s, side="right")), ends.size):
+                a, b = max(int(starts[k]), s) - s, min(int(ends[k]), s + r) - s
+                if a >= r:
+                    break
+                out[target[k]] += phi[:, a:b] @ w[a:b]
+
     def _plan(self, r: int) -> _BlockPlan:
         """The views of the buffers for a block of ``r`` samples (cached per r)."""
         plan = self._plans.get(r)

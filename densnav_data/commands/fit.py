@@ -23,15 +23,21 @@ examples:
   densnav fit data.zarr --dictionary monomial:8 --out model.npz --no-drift --json
   densnav fit logs.zarr --dictionary legendre:6 --out model.npz --derivatives backward
   densnav fit big.zarr --dictionary legendre:8 --out model.npz --scheduler tcp://10.0.0.5:8786
+  densnav fit datasets/force-robot.zarr --dictionary legendre:3 --out model.npz --bootstrap 200
+  densnav fit positions.zarr --dictionary legendre:3 --out model.npz --derivatives positions \
+      --velocity-bound 1.5
 
 --derivatives: xdot (logged qvel), backward / central (finite differences of x inside
 episodes; backward matches zero-order-hold logs sampled at the end of each hold), discrete
 (bilinear discrete EDMD, generator by second-order inversion), auto (xdot when present, else
-the difference scheme the dataset's sampling attributes call for).
+the difference scheme the dataset's sampling attributes call for), positions (a mechanical
+system logged by its positions: the state (q, v) and its derivative from central differences of
+q matched to the sampling convention; the velocity columns and xdot, if logged, are not used
+and the report compares with the fit on them).
 The last --holdout fraction of the episodes is held out for the diagnostics.
+--bootstrap B resamples the training episodes B times (per-episode statistics, one pass) and
+stores the replicates' vector fields in the model; the report gives the interval widths.
 """
-
-ANALYTIC_FOR_ROBOT = {"velocity": "analytic:single-integrator"}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,7 +57,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-drift", action="store_true",
                    help="known structure: no drift (L_0 = 0), fit input generators only")
     p.add_argument("--derivatives", default="auto",
-                   choices=("auto", "xdot", "backward", "forward", "central", "discrete"))
+                   choices=("auto", "xdot", "backward", "forward", "central", "discrete",
+                            "positions"))
+    p.add_argument("--velocity-bound", type=float, default=None, metavar="V",
+                   help="--derivatives positions on a log of positions only: the velocity box "
+                        "[-V, V] of the (q, v) fit")
+    p.add_argument("--bootstrap", type=int, default=0, metavar="B",
+                   help="episode bootstrap with B replicates: confidence intervals on the "
+                        "vector fields, replicates stored in the model (default 0: none)")
+    p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the resampling (0)")
     p.add_argument("--holdout", type=float, default=0.1,
                    help="fraction of episodes held out for diagnostics (default 0.1)")
     p.add_argument("--scheduler", default=None,
@@ -89,10 +103,13 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
 
     from densnav_data.dataset import TrajectoryDataset
     from estimation import diagnostics as diag
+    from estimation import fit_report as fr
+    from estimation.bootstrap import bootstrap_dataset
     from estimation.dictionaries import make_dictionary
     from estimation.discrete import DiscreteEDMD
     from estimation.edmd import GeneratorEDMD, finite_differences, pick_difference
     from estimation.model import OperatorModel
+    from estimation.positions import positions_box
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:
@@ -102,15 +119,23 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     box = ds.box
     if box is None:
         raise DensnavError(f"{args.dataset}: dataset has no domain box (attribute 'domain')")
+    mode = args.derivatives
+    robot = ds.attrs.get("robot") or {}
+    if mode == "positions":
+        box = positions_box(box, robot, args.velocity_bound)
     dictionary = make_dictionary(args.dictionary, box)
-    if dictionary.n_dims != ds.n_state:
+    if mode != "positions" and dictionary.n_dims != ds.n_state:
         raise DensnavError(
             f"{args.dataset}: state dimension {ds.n_state} does not match dictionary "
             f"{dictionary.spec} (dimension {dictionary.n_dims})"
         )
     train, held = _split(ds.n_episodes, args.holdout)
     progress = not (args.quiet or args.json)
-    mode = args.derivatives
+    if args.bootstrap and (args.bootstrap < 2 or mode == "discrete" or args.scheduler):
+        raise DensnavError(
+            f"--bootstrap {args.bootstrap}: needs B >= 2 and a generator fit without --scheduler "
+            "(not --derivatives discrete)"
+        )
     if mode == "xdot" and not ds.has_xdot:
         raise DensnavError(
             f"{args.dataset}: has no data/xdot; use --derivatives backward|forward|central|discrete"
@@ -128,8 +153,9 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     else:
         est = GeneratorEDMD(
             dictionary, ridge=args.ridge, fit_drift=not args.no_drift,
-            derivatives="xdot" if mode == "xdot" else "finite_difference",
-            difference="auto" if mode == "xdot" else mode, progress=progress,
+            derivatives={"xdot": "xdot", "positions": "positions"}.get(mode, "finite_difference"),
+            difference=mode if mode in ("backward", "forward", "central") else "auto",
+            progress=progress,
         )
         if args.scheduler:
             from estimation.distributed import fit_dask
@@ -138,6 +164,9 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
         else:
             est.fit_dataset(ds, episodes=train)
     fit_seconds = time.perf_counter() - t0
+    boot = None
+    if args.bootstrap:
+        boot = bootstrap_dataset(est, ds, args.bootstrap, args.bootstrap_seed, episodes=train)
 
     L = est.generators_
     report: dict[str, Any] = {
@@ -161,7 +190,10 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
         X = np.concatenate([e["x"] for e in eps])
         U = np.concatenate([e["u"] for e in eps])
         ends = np.cumsum([len(e["x"]) for e in eps])
-        if ds.has_xdot:
+        if mode == "positions":
+            Xe, Ue, Xde, _, _ = est.samples(X, U, None, ends, ds.dt, ds.attrs)
+            source = est.derivatives_
+        elif ds.has_xdot:
             Xe, Ue, Xde = X, U, np.concatenate([e["xdot"] for e in eps])
             source = "xdot"
         else:
@@ -171,19 +203,20 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
             Xe, Ue, Xde = finite_differences(X, U, ends, ds.dt, source)
         heldout["dpsi_relative_error"] = diag.dpsi_error(L, dictionary, Xe, Ue, Xde)
         heldout["dpsi_reference"] = source
-        heldout["multistep"] = diag.multistep_error(L, dictionary, eps[:50], ds.dt, horizon=10)
+        heldout["multistep"] = None if mode == "positions" else diag.multistep_error(
+            L, dictionary, eps[:50], ds.dt, horizon=10)
     report["heldout"] = heldout
     report["spectrum"] = diag.spectrum(L)
-    analytic = ANALYTIC_FOR_ROBOT.get(ds.robot_name or "")
-    if analytic and L.shape[0] - 1 == dictionary.n_dims:
-        report["generator_error"] = diag.generator_error(L, dictionary, analytic)
-        robot = ds.attrs.get("robot") or {}
-        if robot.get("time_constant") and robot.get("timestep"):
-            report["expected_lag_bias"] = diag.servo_lag_bias(
-                robot["time_constant"], robot["timestep"], ds.dt
-            )
-    else:
-        report["generator_error"] = None
+    report["coverage"] = fr.sample_coverage(ds, box, train)
+    analytic = fr.analytic_errors(L, est.predict_fields, dictionary, robot, ds.dt)
+    report["analytic"] = analytic
+    report["generator_error"] = analytic["generator_error"] if analytic else None
+    report["field_error"] = analytic["field_error"] if analytic else None
+    if analytic and "expected_lag_bias" in analytic:
+        report["expected_lag_bias"] = analytic["expected_lag_bias"]
+    report["positions_vs_qvel"] = (fr.positions_vs_xdot(est, ds, train)
+                                   if mode == "positions" else None)
+    report["bootstrap"] = boot.summary(est.fields_) if boot is not None else None
     model = OperatorModel.from_estimator(
         est,
         data={"dataset": str(args.dataset), "n_samples": report["samples"],
@@ -192,11 +225,15 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
               "robot": ds.robot_name, "state_names": ds.state_names,
               "control_names": ds.control_names, "derivatives": est.derivatives_},
         diagnostics={k: report[k] for k in ("condition_number_G", "rank_G", "heldout", "spectrum",
-                                            "generator_error")},
+                                            "generator_error", "field_error", "coverage",
+                                            "positions_vs_qvel", "bootstrap")},
         settings={"dictionary": dictionary.spec, "ridge": args.ridge,
                   "fit_drift": not args.no_drift, "derivatives": args.derivatives,
-                  "holdout": args.holdout, "scheduler": args.scheduler},
+                  "holdout": args.holdout, "scheduler": args.scheduler,
+                  "velocity_bound": args.velocity_bound, "bootstrap": args.bootstrap,
+                  "bootstrap_seed": args.bootstrap_seed},
     )
+    model.bootstrap = boot
     model.save(out, overwrite=args.overwrite)
     report["out"] = str(out)
     report["seconds"] = time.perf_counter() - t0
@@ -214,20 +251,38 @@ def _print_report(r: dict[str, Any]) -> None:
     h = r.get("heldout") or {}
     if h:
         ms = h["multistep"]
-        p(f"  held-out: dPsi rel. error {h['dpsi_relative_error']:.3g} (vs {h['dpsi_reference']}),"
-          f" {ms['horizon_steps']}-step state prediction rel. error {ms['relative']:.3g}"
-          f" (rmse {ms['rmse']:.3g})")
+        p(f"  held-out: dPsi rel. error {h['dpsi_relative_error']:.3g} (vs {h['dpsi_reference']})"
+          + (f", {ms['horizon_steps']}-step state prediction rel. error {ms['relative']:.3g}"
+             f" (rmse {ms['rmse']:.3g})" if ms else ""))
+    c = r.get("coverage")
+    if c:
+        p(f"  coverage: {c['occupied']:.1%} of {c['cells']} cells ({c['bins']} per axis) hold "
+          f"a sample, {c['occupied_5']:.1%} at least 5")
     s = r["spectrum"]
     p(f"  drift spectrum: max Re {s['drift_max_real']:.3g}")
     g = r.get("generator_error")
     if g:
         per = ", ".join(f"{v:.2e}" for v in g["per_operator"])
         p(f"  vs {g['reference']}: rel. error per L_j [{per}], overall {g['overall']:.2e}")
+        f = r.get("field_error")
+        if f:
+            per = ", ".join(f"{v:.2e}" for v in f["per_field"])
+            p(f"  vs {f['reference']}: vector fields f_j, RMS error over the box / RMS [{per}]")
         b = r.get("expected_lag_bias")
         if b:
             p(f"  actuator lag (tau = {b['time_constant']:g} s): expected bias "
               f"xdot {b['xdot']:.2e},"
               f" backward differences {b['backward']:.2e}")
+    q = r.get("positions_vs_qvel")
+    if q:
+        per = ", ".join(f"{v:.2e}" for v in q["field_error"]["per_field"])
+        p(f"  positions only vs the fit on the logged qvel: vector fields [{per}]")
+    bs = r.get("bootstrap")
+    if bs:
+        per = ", ".join(f"{v:.3g}" for v in bs["halfwidth_rms"])
+        p(f"  bootstrap ({bs['replicates']} episode resamples of {bs['episodes']}, seed "
+          f"{bs['seed']}): {bs['level']:.0%} interval half-width, RMS over the box, per f_j "
+          f"[{per}]")
     p(f"  {r['seconds']:.2f} s (fit {r['seconds_fit']:.2f} s)")
 
 
