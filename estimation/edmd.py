@@ -125,7 +125,9 @@ def solve_generators(
     """Solve ``L = H (G + ridge N I)^-1`` (and the field coefficients) from statistics.
 
     The ridge is relative to the per-sample statistics G / N, so it does not depend on N.
-    Internally the system is Jacobi-scaled before the symmetric eigen-solve.
+    Internally the system is Jacobi-scaled before the symmetric eigen-solve. With
+    ``cond_warn = inf`` the unscaled spectrum is skipped and ``condition_number`` is that of the
+    Jacobi-scaled G / N (one eigen-solve instead of two).
 
     Returns
     -------
@@ -150,8 +152,9 @@ def solve_generators(
     lam_max = float(max(lam[-1], 0.0))
     tol = lam_max * p * np.finfo(float).eps * 10
     rank = int(np.sum(lam > tol))
-    raw = np.linalg.eigvalsh(A)
-    cond = float(raw[-1] / raw[0]) if raw[0] > 0 else float("inf")
+    # cond_warn = inf (bootstrap replicates): no unscaled spectrum, the scaled one's ratio
+    ends = np.linalg.eigvalsh(A)[[0, -1]] if np.isfinite(cond_warn) else lam[[0, -1]]
+    cond = float(ends[1] / ends[0]) if ends[0] > 0 else float("inf")
     if rank < p and ridge <= 0:
         raise DensnavError(
             f"{who}: too few informative samples: G has rank {rank} < {p} = D(m+1) regressors "
@@ -159,7 +162,7 @@ def solve_generators(
             "and inputs, or a ridge > 0"
         )
     if cond > cond_warn and ridge == 0:
-        suggestion = float(raw[-1]) / 1e10
+        suggestion = float(ends[1]) / 1e10
         warnings.warn(
             f"{who}: G is ill-conditioned (condition number {cond:.3g}); consider ridge="
             f"{suggestion:.1e} (largest eigenvalue of G/N over 1e10) or an orthonormal dictionary",

@@ -16,6 +16,9 @@ _EXPORTS = {
     "InitialStates": "sim.excitation",
     "episode_rngs": "sim.excitation",
     "CollectResult": "sim.collect",
+    "FlowForcing": "sim.flow",
+    "NoiseModel": "sim.noise",
+    "physics_resolution": "sim.batched",
 }
 # ``collect`` itself is not re-exported: the name is the submodule ``sim.collect`` (import
 # machinery rebinds the package attribute), so use ``from sim.collect import collect``.

@@ -27,8 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--model", required=True,
-                   help="operator-model file, analytic:single-integrator or "
-                        "analytic:double-integrator")
+                   help="operator-model file, analytic:single-integrator, "
+                        "analytic:double-integrator, analytic:flow-vortex, analytic:flow-river "
+                        "or analytic:flow-SPEC (a current, e.g. flow-vortex:strength=1.5)")
     p.add_argument("--out", required=True, help="controller artifact to write (.npz)")
     p.add_argument("--dictionary", default=None,
                    help="dictionary spec (default: the problem's [synthesis] dictionary or "
