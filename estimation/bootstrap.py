@@ -69,7 +69,7 @@ class EpisodeStatistics:
         self.n_episodes = int(n_episodes)
         D, n, m = dictionary.n_features, dictionary.n_dims, self.n_inputs
         P = D * (m + 1)
-        engine = self._acc._engine
+        engine = self._acc.engine
         per = (engine.n_moments * engine.n_weights if engine is not None
                else P * P + (D + n) * P + m + m * m)
         need = 8.0 * per * self.n_episodes
@@ -104,7 +104,7 @@ class EpisodeStatistics:
         ends = np.append(change, episode.size)
         target = episode[ends - 1]
         np.add.at(self.rows, target, np.diff(np.concatenate([[0], ends])))
-        engine = self._acc._engine
+        engine = self._acc.engine
         if engine is not None:
             engine.add_segment_moments(self._mom, X, U, Xdot, ends, target)
             return
@@ -129,7 +129,7 @@ class EpisodeStatistics:
             )
         D, n, m = self.dictionary.n_features, self.dictionary.n_dims, self.n_inputs
         N = int(round(float(w @ self.rows)))
-        engine = self._acc._engine
+        engine = self._acc.engine
         if engine is not None:
             mom = np.tensordot(w, self._mom, axes=1)
             G, H, Hx = engine.statistics(mom)

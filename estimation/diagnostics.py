@@ -220,24 +220,54 @@ def field_error(
             "max": max(per), "norm": "RMS over the box of |f_hat - f| / RMS of |f|"}
 
 
+class CoverageCounter:
+    """Counts of samples per cell of a ``bins^n`` grid of the box (and per slab of a ``4 bins``
+    grid of each axis), accumulated block by block; :meth:`summary` is :func:`coverage`."""
+
+    def __init__(self, box: Box, bins: int = 6) -> None:
+        self.box, self.bins = box, int(bins)
+        self.counts = np.zeros(self.bins**box.n, dtype=np.int64)
+        self.slabs = np.zeros((box.n, 4 * self.bins), dtype=bool)
+        self.lo = np.full(box.n, np.inf)
+        self.hi = np.full(box.n, -np.inf)
+        self.n_samples = self.n_inside = 0
+
+    def add(self, X: np.ndarray) -> None:
+        """Count the rows of X (N, n)."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        if X.size == 0:
+            return
+        box, b = self.box, self.bins
+        inside = box.contains(X)
+        s = (X[inside] - box.lo_array) / box.widths
+        idx = np.clip((s * b).astype(np.int64), 0, b - 1)
+        self.counts += np.bincount(np.ravel_multi_index(idx.T, (b,) * box.n),
+                                   minlength=self.counts.size)
+        fine = np.clip((s * 4 * b).astype(np.int64), 0, 4 * b - 1)
+        for k in range(box.n):
+            self.slabs[k, fine[:, k]] = True
+        self.lo = np.minimum(self.lo, X.min(axis=0))
+        self.hi = np.maximum(self.hi, X.max(axis=0))
+        self.n_samples += X.shape[0]
+        self.n_inside += int(inside.sum())
+
+    def summary(self, min_count: int = 5) -> dict[str, Any]:
+        return {
+            "bins": self.bins,
+            "cells": int(self.counts.size),
+            "occupied": float(np.mean(self.counts > 0)),
+            f"occupied_{min_count}": float(np.mean(self.counts >= min_count)),
+            "inside": self.n_inside / self.n_samples if self.n_samples else 0.0,
+            "axis_slabs_occupied": self.slabs.mean(axis=1).tolist(),
+            "axis_range": np.stack([self.lo, self.hi], axis=1).tolist() if self.n_samples
+            else [],
+        }
+
+
 def coverage(X: np.ndarray, box: Box, bins: int = 6, min_count: int = 5) -> dict[str, Any]:
     """How the samples X (N, n) fill the box: the fraction of the ``bins^n`` equal cells holding
-    at least one and at least ``min_count`` samples, and per axis the fraction of ``4 bins``
-    equal slabs that hold a sample and the sample range."""
-    X = np.atleast_2d(np.asarray(X, dtype=float))
-    lo, w = box.lo_array, box.widths
-    inside = box.contains(X)
-    idx = np.clip(((X[inside] - lo) / w * bins).astype(np.int64), 0, bins - 1)
-    counts = np.bincount(np.ravel_multi_index(idx.T, (bins,) * box.n), minlength=bins**box.n)
-    fine = 4 * bins
-    slabs = np.clip(((X[inside] - lo) / w * fine).astype(np.int64), 0, fine - 1)
-    return {
-        "bins": int(bins),
-        "cells": int(counts.size),
-        "occupied": float(np.mean(counts > 0)),
-        f"occupied_{min_count}": float(np.mean(counts >= min_count)),
-        "inside": float(np.mean(inside)) if len(X) else 0.0,
-        "axis_slabs_occupied": [float(np.unique(slabs[:, k]).size / fine) for k in range(box.n)],
-        "axis_range": [[float(X[:, k].min()), float(X[:, k].max())] for k in range(box.n)]
-        if len(X) else [],
-    }
+    at least one and at least ``min_count`` samples, the fraction of the samples inside, and per
+    axis the fraction of ``4 bins`` equal slabs that hold a sample and the sample range."""
+    counter = CoverageCounter(box, bins)
+    counter.add(X)
+    return counter.summary(min_count)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from densnav_data.geometry import Box
-from estimation.diagnostics import coverage, field_error, generator_error, servo_lag_bias
+from estimation.diagnostics import CoverageCounter, field_error, generator_error, servo_lag_bias
 from estimation.dictionaries import Dictionary
 from estimation.edmd import GeneratorEDMD, dataset_chunks, episode_mask
 from estimation.operators import VectorFieldOperators, analytic_for_robot
@@ -74,11 +74,12 @@ def positions_vs_xdot(
 def sample_coverage(
     dataset: TrajectoryDataset, box, episodes: np.ndarray | None = None, bins: int = 6
 ) -> dict[str, Any]:
-    """Coverage of ``box`` by the dataset's states (:func:`~estimation.diagnostics.coverage`);
-    for a positions-only dataset on a (q, v) box, of the position axes only."""
+    """Coverage of ``box`` by the dataset's states (:func:`~estimation.diagnostics.coverage`,
+    chunk by chunk); for a positions-only dataset on a (q, v) box, of the position axes."""
     keep = episode_mask(episodes, dataset.n_episodes)
-    X = np.concatenate([x for x, *_ in dataset_chunks(dataset, 1 << 20, keep)] or
-                       [np.zeros((0, dataset.n_state))])
-    if X.shape[1] != box.n:
-        box = Box(box.lo[: X.shape[1]], box.hi[: X.shape[1]])
-    return coverage(X, box, bins=bins)
+    if dataset.n_state != box.n:
+        box = Box(box.lo[: dataset.n_state], box.hi[: dataset.n_state])
+    counter = CoverageCounter(box, bins)
+    for x, *_ in dataset_chunks(dataset, 1 << 16, keep):
+        counter.add(x)
+    return counter.summary()

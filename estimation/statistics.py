@@ -602,6 +602,11 @@ class StatisticsAccumulator:
             self._mom = np.zeros((e.n_moments, e.n_weights))
         self._pending = False
 
+    @property
+    def engine(self) -> _MomentEngine | None:
+        """The moment engine (None for the direct engine)."""
+        return self._engine
+
     def update(
         self, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray, *, check: str | None = None
     ) -> None:

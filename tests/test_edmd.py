@@ -410,3 +410,29 @@ def test_multistep_needs_a_horizon():
         multistep_error(L, d, eps, 0.1, horizon=0)
     with pytest.raises(DensnavError, match="no held-out episode has 2 rows"):
         multistep_error(L, d, [{"x": np.zeros((1, 2)), "u": np.zeros((1, 2))}], 0.1)
+
+
+def test_coverage_and_field_error_closed_forms():
+    from estimation.diagnostics import CoverageCounter, coverage, field_error
+    from estimation.operators import single_integrator
+
+    box = Box.cube(2)
+    centres = Box((-5 / 6,) * 2, (5 / 6,) * 2).grid(6)  # one point per cell of a 6 x 6 grid
+    c = coverage(np.vstack([centres[:18]] * 5 + [[[3.0, 0.0]]]), box)
+    assert (c["occupied"], c["occupied_5"], c["cells"]) == (0.5, 0.5, 36)
+    assert c["inside"] == pytest.approx(90 / 91)
+    counter = CoverageCounter(box)
+    for block in np.array_split(centres, 4):  # block by block equals all at once
+        counter.add(block)
+    assert counter.summary() == coverage(centres, box)
+    # f_hat = f + (e, 0) with e constant: RMS error e, relative to the RMS |e_j| = 1
+    ref = single_integrator(2)
+
+    def shifted(X):
+        F = ref.fields(X)
+        F[:, 1:, 0] += 0.01
+        return F
+
+    err = field_error(shifted, ref, box)
+    assert err["per_field"][0] == pytest.approx(0.0, abs=1e-15)
+    assert err["per_field"][1:] == pytest.approx([0.01, 0.01], rel=1e-12)
