@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from densnav_data.errors import DensnavError
-from sim.batched import BatchedRobot, simulate_closed_loop, simulate_loop_reference
+from sim.batched import (
+    _PROBE,
+    EXACT_TOLERANCE,
+    BatchedRobot,
+    physics_resolution,
+    simulate_closed_loop,
+    simulate_loop_reference,
+)
 from sim.robots import load_robot
 
 
@@ -121,8 +128,6 @@ def test_physics_resolution_is_measured_per_robot():
     tau^2 / (tau + dt) |v_prev - u| <= 2 tau^2 / dt against the refined steps, at most K of them
     over the probe's K periods; the force robot's implicit damping and the flow robot's
     current are first-order in the step and are not exact."""
-    from sim.batched import _PROBE, EXACT_TOLERANCE, physics_resolution
-
     dt = 0.1
     vel = physics_resolution(load_robot("velocity"), dt)
     tau = load_robot("velocity").time_constant

@@ -12,14 +12,17 @@ from est_synthetic import uniform_samples, write_dataset, zoh_single_integrator
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import (
+    CoverageCounter,
     analytic_generators,
     coordinate_coefficients,
+    coverage,
+    field_error,
     generator_error,
     servo_lag_bias,
 )
 from estimation.dictionaries import make_dictionary
 from estimation.edmd import GeneratorEDMD, IllConditionedWarning, finite_differences
-from estimation.operators import VectorFieldOperators
+from estimation.operators import VectorFieldOperators, single_integrator
 from estimation.statistics import accumulate
 
 BOX = Box.cube(2)
@@ -413,9 +416,6 @@ def test_multistep_needs_a_horizon():
 
 
 def test_coverage_and_field_error_closed_forms():
-    from estimation.diagnostics import CoverageCounter, coverage, field_error
-    from estimation.operators import single_integrator
-
     box = Box.cube(2)
     centres = Box((-5 / 6,) * 2, (5 / 6,) * 2).grid(6)  # one point per cell of a 6 x 6 grid
     c = coverage(np.vstack([centres[:18]] * 5 + [[[3.0, 0.0]]]), box)

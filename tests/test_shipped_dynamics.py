@@ -18,6 +18,7 @@ from densnav_data.geometry import Box
 from estimation.diagnostics import coverage, field_error, generator_error
 from estimation.dictionaries import make_dictionary
 from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import VectorFieldOperators, analytic_for_robot
 from sim.robots import load_robot
 
@@ -126,8 +127,6 @@ def test_positions_only_csv_fits_the_force_robot(tmp_path, capsys):
                  "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["derivatives"] == "positions:end_of_hold" and report["D"] == 5
-    from estimation.model import OperatorModel
-
     model = OperatorModel.load(out)
     d = make_dictionary("legendre:1", FORCE_BOX)
     qvel = GeneratorEDMD(d).fit_dataset(ds, episodes=np.arange(n))
