@@ -42,6 +42,11 @@ METRIC_KEYS: dict[str, str] = {
     "control_dt": "control period (s), zero-order hold",
     "physics_timestep": "MuJoCo timestep used (s)",
     "substeps": "physics steps per control period",
+    "physics_exact_at_control_dt": "whether one physics step per control period was measured "
+    "exact for this robot (sim.physics.physics_resolution; null when the caller set the "
+    "resolution); if not, the physics runs at the robot's own MJCF timestep",
+    "physics_resolution": "why the physics runs at physics_timestep (the probe's measured "
+    "deviations, or the caller's choice)",
     "seed": "seed of the initial-state sampling",
     "initial_mass": "int delta_0 dx (the objective is mass x mean per-rollout value)",
     "objective_mc": "Monte-Carlo objective: truncated integral + frozen-state tail estimate",
@@ -376,12 +381,15 @@ def compute_metrics(
         Recorded.
     """
     t, X, U = rollouts.t, rollouts.X, rollouts.U
+    physics = (getattr(rollouts, "settings", None) or {}).get("physics") or {}
     metrics: dict[str, Any] = {
         "n_rollouts": X.shape[0],
         "horizon": float(t[-1]),
         "control_dt": float(rollouts.control_dt),
         "physics_timestep": float(rollouts.timestep),
         "substeps": int(rollouts.substeps),
+        "physics_exact_at_control_dt": physics.get("exact_at_control_dt"),
+        "physics_resolution": physics.get("reason"),
         "seed": seed,
         "initial_mass": float(problem.initial.mass),
     }

@@ -1,16 +1,19 @@
 """Diagnostics of estimated generators: held-out derivative error, multi-step prediction of
-observables, spectrum, and the error against analytic generators."""
+observables, spectrum, the error against analytic generators and vector fields, and the
+coverage of the state box by the data."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
 
 from densnav_data.errors import DensnavError
+from densnav_data.geometry import Box
 from estimation.dictionaries import Dictionary
-from estimation.operators import ANALYTIC_MODELS, GeneratorOperators
+from estimation.operators import GeneratorOperators, analytic_model
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.statistics import input_weights
 
@@ -131,7 +134,7 @@ def generator_error(
     single integrator's drift) is measured against the mean norm of the nonzero true ones.
     ``max`` is the worst of them and ``overall`` the error of the stacked operator.
     """
-    ops = ANALYTIC_MODELS[analytic]() if isinstance(analytic, str) else analytic
+    ops = analytic_model(analytic) if isinstance(analytic, str) else analytic
     if ops.n_inputs + 1 != generators.shape[0]:
         raise DensnavError(
             f"generator error: {getattr(ops, 'name', 'analytic model')} has {ops.n_inputs} inputs, "
@@ -170,3 +173,101 @@ def servo_lag_bias(time_constant: float, timestep: float, dt: float) -> dict[str
         "xdot": float(r**steps),
         "backward": float(r * (1.0 - r**steps) / (steps * (1.0 - r))),
     }
+
+
+#: Gauss nodes per axis of the field-error quadrature, by state dimension (the fields compared
+#: are smooth; 40^2 and 8^4 nodes resolve the shipped currents and double integrator).
+FIELD_ERROR_NODES = {1: 80, 2: 40, 3: 14, 4: 8}
+
+
+def field_error(
+    fields: Callable[[np.ndarray], np.ndarray],
+    reference: GeneratorOperators,
+    box: Box,
+    nodes: int | None = None,
+) -> dict[str, Any]:
+    """Relative RMS error over the box of estimated vector fields against reference fields.
+
+    ``per_field[j] = ||f_j_hat - f_j||_{L2(X)} / ||f_j||_{L2(X)}`` (Euclidean norm of the
+    vector at each point, integrated by Gauss-Legendre quadrature over the box, i.e. the RMS
+    over the box relative to the RMS of the true field); a true field that is zero (no drift) is
+    measured against the mean norm of the nonzero ones. ``max`` is the worst.
+
+    Parameters
+    ----------
+    fields
+        ``fields(X) -> (N, m+1, n)``, e.g. ``OperatorModel.fields``.
+    reference
+        Operators with a ``fields`` callable (a ``VectorFieldOperators``).
+    box
+        The box X.
+    nodes
+        Gauss nodes per axis (default :data:`FIELD_ERROR_NODES`).
+    """
+    quad = box_quadrature(box, nodes or FIELD_ERROR_NODES.get(box.n, 6))
+    F_hat = np.asarray(fields(quad.points))
+    F = np.asarray(reference.fields(quad.points))
+    if F_hat.shape != F.shape:
+        raise DensnavError(
+            f"field error: estimated fields have shape {F_hat.shape}, the reference "
+            f"{getattr(reference, 'name', '')} {F.shape}"
+        )
+    err = np.sqrt(quad.integrate(np.sum((F_hat - F) ** 2, axis=2)))
+    norms = np.sqrt(quad.integrate(np.sum(F**2, axis=2)))
+    ref = float(norms[norms > 0].mean()) if np.any(norms > 0) else 1.0
+    per = [float(e / (nrm if nrm > 0 else ref)) for e, nrm in zip(err, norms, strict=True)]
+    return {"reference": getattr(reference, "name", "reference"), "per_field": per,
+            "max": max(per), "norm": "RMS over the box of |f_hat - f| / RMS of |f|"}
+
+
+class CoverageCounter:
+    """Counts of samples per cell of a ``bins^n`` grid of the box (and per slab of a ``4 bins``
+    grid of each axis), accumulated block by block; :meth:`summary` is :func:`coverage`."""
+
+    def __init__(self, box: Box, bins: int = 6) -> None:
+        self.box, self.bins = box, int(bins)
+        self.counts = np.zeros(self.bins**box.n, dtype=np.int64)
+        self.slabs = np.zeros((box.n, 4 * self.bins), dtype=bool)
+        self.lo = np.full(box.n, np.inf)
+        self.hi = np.full(box.n, -np.inf)
+        self.n_samples = self.n_inside = 0
+
+    def add(self, X: np.ndarray) -> None:
+        """Count the rows of X (N, n)."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        if X.size == 0:
+            return
+        box, b = self.box, self.bins
+        inside = box.contains(X)
+        s = (X[inside] - box.lo_array) / box.widths
+        idx = np.clip((s * b).astype(np.int64), 0, b - 1)
+        self.counts += np.bincount(np.ravel_multi_index(idx.T, (b,) * box.n),
+                                   minlength=self.counts.size)
+        fine = np.clip((s * 4 * b).astype(np.int64), 0, 4 * b - 1)
+        for k in range(box.n):
+            self.slabs[k, fine[:, k]] = True
+        self.lo = np.minimum(self.lo, X.min(axis=0))
+        self.hi = np.maximum(self.hi, X.max(axis=0))
+        self.n_samples += X.shape[0]
+        self.n_inside += int(inside.sum())
+
+    def summary(self, min_count: int = 5) -> dict[str, Any]:
+        return {
+            "bins": self.bins,
+            "cells": int(self.counts.size),
+            "occupied": float(np.mean(self.counts > 0)),
+            f"occupied_{min_count}": float(np.mean(self.counts >= min_count)),
+            "inside": self.n_inside / self.n_samples if self.n_samples else 0.0,
+            "axis_slabs_occupied": self.slabs.mean(axis=1).tolist(),
+            "axis_range": np.stack([self.lo, self.hi], axis=1).tolist() if self.n_samples
+            else [],
+        }
+
+
+def coverage(X: np.ndarray, box: Box, bins: int = 6, min_count: int = 5) -> dict[str, Any]:
+    """How the samples X (N, n) fill the box: the fraction of the ``bins^n`` equal cells holding
+    at least one and at least ``min_count`` samples, the fraction of the samples inside, and per
+    axis the fraction of ``4 bins`` equal slabs that hold a sample and the sample range."""
+    counter = CoverageCounter(box, bins)
+    counter.add(X)
+    return counter.summary(min_count)

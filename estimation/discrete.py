@@ -29,14 +29,8 @@ from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import coordinate_coefficients
 from estimation.dictionaries import Dictionary
-from estimation.edmd import (
-    check_samples,
-    dataset_chunks,
-    episode_ends_from_ids,
-    episode_mask,
-    resolve_dictionary,
-    solve_generators,
-)
+from estimation.edmd import check_samples, resolve_dictionary, solve_generators
+from estimation.episodes import dataset_chunks, episode_ends_from_ids, episode_mask
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
 
 __all__ = ["GENERATOR_METHODS", "DiscreteEDMD", "generators_from_koopman", "transition_pairs"]
@@ -210,3 +204,7 @@ class DiscreteEDMD:
         self.condition_number_ = info["condition_number"]
         self.derivatives_ = f"discrete:{self.generator}"
         return self
+
+    def predict_fields(self, X: np.ndarray) -> np.ndarray:
+        """Vector fields (N, m+1, n) at the rows of X (the coordinate rows of the generators)."""
+        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary_.eval(X))

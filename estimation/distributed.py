@@ -21,9 +21,8 @@ import numpy as np
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from estimation.dictionaries import Dictionary, dictionary_from_dict
-from estimation.edmd import (
-    GeneratorEDMD,
-    check_samples,
+from estimation.edmd import GeneratorEDMD, check_samples
+from estimation.episodes import (
     episode_ends_from_ids,
     episode_mask,
     finite_differences,

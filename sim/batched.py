@@ -1,16 +1,15 @@
 """Batched closed loop in MuJoCo: one ``MjModel`` holding R copies of a robot.
 
-The R copies are generated from the robot's own MJCF through ``MjSpec`` (its options, defaults,
-world geoms and assets are kept; its bodies, with the actuators that drive them, are attached R
-times under prefixed names) with every copy's geoms made non-colliding, so the copies never
-interact. Each control period the policy is evaluated once, vectorised on all R states, its
-output is held (zero-order hold) and the single big model advances ``substeps`` physics steps in
-one ``mj_step(..., nstep=substeps)`` call. Per control period the Python work is: gather the R
-states, call the policy, scatter the R controls.
+The R copies live in one model (:mod:`sim.batched_robot`). Each control period the policy is
+evaluated once, vectorised on all R states, its output is held (zero-order hold) and the single
+big model advances ``substeps`` physics steps in one ``mj_step(..., nstep=substeps)`` call.
+Per control period the Python work is: gather the R states, call the policy, scatter the R
+controls.
 
-``Attach`` cost in MuJoCo grows with the size of the parent spec, so the copies are attached in
-two levels (groups of about sqrt(R) copies, then the groups), which builds 1,000 copies in well
-under a second.
+A robot in a flow advances one physics step at a time, the current's force on every copy
+recomputed in between (:class:`sim.flow.FlowForcing`). The physics resolution (steps per control
+period) is :func:`sim.physics.physics_steps`: the caller's, else the robot's own timestep unless
+one step per period is measured exact (:func:`sim.physics.physics_resolution`).
 """
 
 from __future__ import annotations
@@ -25,12 +24,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from densnav_data.errors import DensnavError
+from sim.batched_robot import BatchedRobot
+from sim.flow import FlowForcing
+from sim.physics import physics_steps
 
 Policy = Callable[[np.ndarray, float], np.ndarray]
-
-_GROUP_BODY = "densnav_copies"
-_JOINT_QPOS = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
-_JOINT_DOF = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
 
 
 @dataclass
@@ -71,217 +69,6 @@ class ClosedLoopResult:
     @property
     def n_steps(self) -> int:
         return int(self.U.shape[1])
-
-
-def _strip_collisions(spec: mujoco.MjSpec) -> None:
-    for geom in spec.geoms:
-        geom.contype = 0
-        geom.conaffinity = 0
-
-
-def _empty_spec(robot) -> mujoco.MjSpec:
-    """The robot's spec without bodies and keyframes (options, defaults, world geoms, assets)."""
-    spec = robot.spec()
-    spec.copy_during_attach = True
-    for body in list(spec.worldbody.bodies):
-        spec.delete(body)
-    for key in list(spec.keys):
-        spec.delete(key)
-    return spec
-
-
-def _group_spec(robot, bodies: list, count: int, prefix: str) -> mujoco.MjSpec:
-    """A spec with one static body holding ``count`` prefixed copies of ``bodies``.
-
-    Built from the robot's own spec so that attaching raises no option conflicts."""
-    spec = _empty_spec(robot)
-    for geom in list(spec.worldbody.geoms):
-        spec.delete(geom)
-    group = spec.worldbody.add_body(name=_GROUP_BODY)
-    for i in range(count):
-        frame = group.add_frame()
-        for body in bodies:
-            frame.attach_body(body, f"{prefix}{i}/", "")
-    return spec
-
-
-def batched_spec(robot, n_copies: int) -> tuple[mujoco.MjSpec, list]:
-    """``MjSpec`` with ``n_copies`` non-colliding copies of ``robot`` and each copy's name prefix.
-
-    Parameters
-    ----------
-    robot
-        A :class:`sim.robots.Robot` (anything with ``.spec()`` returning a fresh ``MjSpec``).
-    n_copies
-        Number of copies R >= 1.
-
-    Returns
-    -------
-    spec, prefixes
-        The spec and, for copy r, the prefix of its element names (``name = prefix + original``).
-    """
-    if int(n_copies) < 1:
-        raise DensnavError(f"batched model: number of copies must be >= 1, got {n_copies}")
-    n_copies = int(n_copies)
-    child = robot.spec()
-    _strip_collisions(child)
-    bodies = list(child.worldbody.bodies)
-    if not bodies:
-        raise DensnavError(f"robot {getattr(robot, 'name', '?')}: MJCF has no bodies to copy")
-    parent = _empty_spec(robot)
-    group_size = max(1, math.isqrt(n_copies))
-    n_full, rest = divmod(n_copies, group_size)
-    full = _group_spec(robot, bodies, group_size, "a")
-    prefixes = []
-    for g in range(n_full):
-        parent.worldbody.add_frame().attach_body(full.body(_GROUP_BODY), f"g{g}/", "")
-        prefixes += [f"g{g}/a{i}/" for i in range(group_size)]
-    if rest:
-        last = _group_spec(robot, bodies, rest, "a")
-        parent.worldbody.add_frame().attach_body(last.body(_GROUP_BODY), f"g{n_full}/", "")
-        prefixes += [f"g{n_full}/a{i}/" for i in range(rest)]
-    return parent, prefixes
-
-
-class BatchedRobot:
-    """R copies of a robot in one ``MjModel`` / ``MjData`` with per-copy state access.
-
-    Parameters
-    ----------
-    robot
-        A :class:`sim.robots.Robot`.
-    n_copies
-        R.
-    timestep
-        Physics timestep (default: the robot's).
-    """
-
-    def __init__(self, robot, n_copies: int, timestep: float | None = None) -> None:
-        t0 = _time.perf_counter()
-        self.robot = robot
-        spec, prefixes = batched_spec(robot, n_copies)
-        try:
-            self.model = spec.compile()
-        except ValueError as exc:
-            msg = " ".join(str(exc).split())
-            raise DensnavError(
-                f"robot {robot.name}: batched model does not compile: {msg}"
-            ) from exc
-        if timestep is not None:
-            self.model.opt.timestep = float(timestep)
-        self.data = mujoco.MjData(self.model)
-        self.n_copies = int(n_copies)
-        base = robot.model
-        obj = mujoco.mjtObj
-        jnt_names = [mujoco.mj_id2name(base, obj.mjOBJ_JOINT, j) for j in range(base.njnt)]
-        act_names = [mujoco.mj_id2name(base, obj.mjOBJ_ACTUATOR, a) for a in range(base.nu)]
-        if any(n is None for n in jnt_names + act_names):
-            raise DensnavError(
-                f"robot {robot.name}: every joint and actuator needs a name to be copied"
-            )
-        qpos, qvel, ctrl = [], [], []
-        for prefix in prefixes:
-            rq, rv = [], []
-            for name in jnt_names:
-                j = self.model.joint(prefix + name)
-                jt = int(self.model.jnt_type[j.id])
-                nq = _JOINT_QPOS.get(jt, 1)
-                nv = _JOINT_DOF.get(jt, 1)
-                rq += range(int(j.qposadr[0]), int(j.qposadr[0]) + nq)
-                rv += range(int(j.dofadr[0]), int(j.dofadr[0]) + nv)
-            qpos.append(rq)
-            qvel.append(rv)
-            ctrl.append([self.model.actuator(prefix + name).id for name in act_names])
-        self.qpos_idx = np.asarray(qpos, dtype=np.intp)  # (R, nq)
-        self.qvel_idx = np.asarray(qvel, dtype=np.intp)  # (R, nv)
-        self.ctrl_idx = np.asarray(ctrl, dtype=np.intp)  # (R, nu)
-        if base.na:
-            raise DensnavError(
-                f"robot {robot.name}: actuators with internal state (na = {base.na}) are not "
-                "supported by the batched closed loop"
-            )
-        sl = robot.slices
-        self._sl_time, self._sl_qpos, self._sl_qvel = sl["time"], sl["qpos"], sl["qvel"]
-        self._template = robot.mj_from_state(np.zeros((1, robot.n_state)))[0]
-        self._rows = np.tile(self._template, (self.n_copies, 1))
-        self.build_seconds = _time.perf_counter() - t0
-
-    @property
-    def timestep(self) -> float:
-        return float(self.model.opt.timestep)
-
-    def set_states(self, X: np.ndarray) -> None:
-        """Put the robot states ``X (R, n)`` into the copies (time reset to 0, qvel per robot)."""
-        S = self.robot.mj_from_state(X)
-        mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self.qpos_idx] = S[:, self._sl_qpos]
-        self.data.qvel[self.qvel_idx] = S[:, self._sl_qvel]
-        mujoco.mj_forward(self.model, self.data)
-
-    def full_states(self) -> np.ndarray:
-        """Per-copy full MuJoCo state rows (R, n_full) in the robot's own layout (a fresh array)."""
-        return self._fill(np.tile(self._template, (self.n_copies, 1)))
-
-    def _fill(self, S: np.ndarray) -> np.ndarray:
-        S[:, self._sl_time] = self.data.time
-        S[:, self._sl_qpos] = self.data.qpos[self.qpos_idx]
-        S[:, self._sl_qvel] = self.data.qvel[self.qvel_idx]
-        return S
-
-    def states(self) -> np.ndarray:
-        """Robot states X (R, n) of the copies (through the robot's state mapping), contiguous."""
-        return np.ascontiguousarray(self.robot.state_from_mj(self._fill(self._rows)))
-
-    def set_controls(self, U: np.ndarray) -> None:
-        """Controls U (R, m) of the copies."""
-        self.data.ctrl[self.ctrl_idx] = U
-
-    def step(self, nstep: int) -> None:
-        """Advance all copies by ``nstep`` physics steps."""
-        mujoco.mj_step(self.model, self.data, nstep=int(nstep))
-
-
-def resolve_substeps(control_dt: float, timestep: float) -> tuple[int, float]:
-    """Physics steps per control period and the timestep that makes them fit it exactly."""
-    if not (control_dt > 0 and math.isfinite(control_dt)):
-        raise DensnavError(f"control_dt must be a positive number, got {control_dt}")
-    if not (timestep > 0 and math.isfinite(timestep)):
-        raise DensnavError(f"physics timestep must be a positive number, got {timestep}")
-    substeps = max(1, round(control_dt / timestep))
-    return substeps, control_dt / substeps
-
-
-def auto_substeps(robot, control_dt: float) -> int:
-    """Physics steps per control period chosen for accuracy at the lowest cost.
-
-    A stiff velocity servo (time constant tau = mass / kv well under the control period)
-    integrated by ``implicitfast`` is unconditionally stable, and one implicit step per period
-    reproduces the exact servo lag to O(tau^2 / dt) (qvel relaxes to u within the period):
-    1 step. Anything else (force robots, other integrators) keeps the robot's own timestep.
-    """
-    tau = getattr(robot, "time_constant", None)
-    implicit = int(robot.model.opt.integrator) in (
-        int(mujoco.mjtIntegrator.mjINT_IMPLICIT), int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
-    )
-    if tau is not None and implicit and tau <= 0.01 * control_dt:
-        return 1
-    return resolve_substeps(control_dt, robot.timestep)[0]
-
-
-def physics_steps(robot, control_dt: float, substeps: int | None, timestep: float | None
-                  ) -> tuple[int, float]:
-    """Physics steps per control period and the physics timestep: ``substeps`` if given, else
-    from ``timestep``, else :func:`auto_substeps`."""
-    if substeps is not None:
-        if int(substeps) < 1:
-            raise DensnavError(f"substeps must be >= 1, got {substeps}")
-        dt_phys = control_dt / int(substeps)
-        resolve_substeps(control_dt, dt_phys)
-        return int(substeps), dt_phys
-    if timestep is not None:
-        return resolve_substeps(control_dt, float(timestep))
-    substeps = auto_substeps(robot, control_dt)
-    return substeps, control_dt / substeps
 
 
 def _check_controls(U, R: int, m: int, t: float) -> np.ndarray:
@@ -327,8 +114,8 @@ def simulate_closed_loop(
         fills a control period.
     substeps
         Physics steps per control period (overrides ``timestep``: timestep = control_dt/substeps).
-        With neither given, :func:`auto_substeps` decides (1 for a stiff velocity servo with an
-        implicit integrator, else the robot's own timestep).
+        With neither given, :func:`physics_resolution` decides (the robot's own timestep unless
+        one step per period is measured exact); ``settings["physics"]`` records it and why.
 
     Returns
     -------
@@ -344,9 +131,11 @@ def simulate_closed_loop(
     if not (horizon > 0 and math.isfinite(horizon)):
         raise DensnavError(f"horizon must be a positive number, got {horizon}")
     control_dt = float(control_dt)
-    substeps, dt_phys = physics_steps(robot, control_dt, substeps, timestep)
+    resolution = physics_steps(robot, control_dt, substeps, timestep)
+    substeps, dt_phys = resolution.substeps, resolution.timestep
     n_steps = max(1, round(float(horizon) / control_dt))
     R, n, m = X0.shape[0], robot.n_state, robot.n_inputs
+    forcing = FlowForcing.for_robot(robot) if robot.flow is not None else None
 
     batch = BatchedRobot(robot, R, timestep=dt_phys)
     batch.set_states(X0)
@@ -364,8 +153,7 @@ def simulate_closed_loop(
     for k in range(n_steps):
         Uk = _check_controls(policy(Xk, float(t[k])), R, m, float(t[k]))
         U[:, k] = Uk
-        batch.set_controls(Uk)
-        batch.step(substeps)
+        batch.advance(Uk, substeps, forcing)
         Xk = batch.states()
         if not np.isfinite(Xk).all():
             raise DensnavError(
@@ -384,7 +172,8 @@ def simulate_closed_loop(
         settings={
             "robot": robot.name, "model_hash": robot.model_hash, "n_rollouts": R,
             "horizon": float(n_steps * control_dt), "control_dt": control_dt,
-            "timestep": dt_phys, "substeps": substeps,
+            "timestep": dt_phys, "substeps": substeps, "physics": resolution.to_dict(),
+            "flow": None if robot.flow is None else robot.flow.spec,
         },
     )
 
@@ -406,7 +195,9 @@ def simulate_loop_reference(
     """
     X0 = np.atleast_2d(np.asarray(X0, dtype=float))
     control_dt = float(control_dt)
-    substeps, dt_phys = physics_steps(robot, control_dt, substeps, timestep)
+    resolution = physics_steps(robot, control_dt, substeps, timestep)
+    substeps, dt_phys = resolution.substeps, resolution.timestep
+    forcing = FlowForcing.for_robot(robot) if robot.flow is not None else None
     n_steps = max(1, round(float(horizon) / control_dt))
     model = mujoco.MjModel.from_xml_string(robot.xml) if robot.path is None else (
         mujoco.MjModel.from_xml_path(str(robot.path))
@@ -430,6 +221,12 @@ def simulate_loop_reference(
             out[r, k] = x[0]
             if k == n_steps:
                 break
-            data.ctrl[:] = np.asarray(policy(x, k * control_dt), dtype=float)[0]
-            mujoco.mj_step(model, data, nstep=substeps)
+            u = np.asarray(policy(x, k * control_dt), dtype=float)[0]
+            data.ctrl[:] = u
+            if forcing is None:
+                mujoco.mj_step(model, data, nstep=substeps)
+                continue
+            for _ in range(substeps):
+                data.qfrc_applied[:] = forcing.qfrc(data.qpos[None], u[None], dt_phys)[0]
+                mujoco.mj_step(model, data)
     return out

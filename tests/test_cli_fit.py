@@ -6,10 +6,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from helpers import write_dataset, zoh_single_integrator
 
 from densnav.cli import main
+from estimation.diagnostics import field_error
 from estimation.model import OperatorModel
+from estimation.operators import single_integrator
 
 SHIPPED = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"
 
@@ -45,6 +48,22 @@ def test_fit_report_and_errors(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "nope.zarr"), "--out", str(out), "--overwrite"]) == 2
     err = capsys.readouterr().err
     assert "nope.zarr" in err and "no such dataset" in err and "Traceback" not in err
+
+
+def test_fit_discrete_reports_its_fields_against_the_analytic_model(tmp_path, capsys):
+    """The discrete fit's report compares its vector fields (the coordinate rows of its
+    generators) with the robot's analytic model, as the generator fits do (measured 2.0e-3:
+    the second-order inversion of the 0.05 s transition operator)."""
+    out = tmp_path / "d.npz"
+    assert main(["fit", str(SHIPPED), "--dictionary", "legendre:3", "--out", str(out),
+                 "--derivatives", "discrete", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["derivatives"] == "discrete:second_order"
+    assert r["field_error"]["reference"] == "analytic:single-integrator"
+    model = OperatorModel.load(out)
+    ref = field_error(model.fields, single_integrator(2), model.dictionary.box)
+    assert r["field_error"]["per_field"] == pytest.approx(ref["per_field"], rel=1e-12)
+    assert r["field_error"]["max"] <= 1e-2
 
 
 def _one_line_error(capsys, argv, *fragments):

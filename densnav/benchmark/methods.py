@@ -178,7 +178,7 @@ def _densnav_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Metho
     """Data-driven stabilising synthesis, mechanism (a) defaults (absorbing ball r = 0.3,
     Rantzer multiplier eps = 0.01)."""
     opts = ctx.options("densnav-absorbing")
-    if problem.box.n != 2 or problem.robot_kind.order != 1:
+    if problem.box.n != 2 or not problem.robot_kind.single_integrator:
         return MethodOutcome(status=f"n/a: mechanism (a) needs the 2-D velocity robot "
                                     f"(robot {problem.robot!r}, n={problem.box.n})")
     if int(getattr(problem, "max_order", 1)) != 1:
@@ -231,7 +231,7 @@ for _name in ("proportional", "potential-field", "density-feedback"):
 def _hard_velocity_problem(problem: Any) -> bool:
     """Whether the problem has hard unsafe sets and a velocity robot (the barrier filter's
     case)."""
-    return (problem.robot_kind.order == 1
+    return (problem.robot_kind.single_integrator
             and any(float(r.gamma) == 0.0 for r in (problem.unsafe or [])))
 
 
@@ -267,7 +267,7 @@ def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome
     n_ref = min(ctx.settings.n_reference or X0.shape[0], X0.shape[0])
     t0 = time.perf_counter()
     kwargs: dict[str, Any] = {"horizon": None, **ctx.options("reference")}
-    if problem.robot_kind.order != 1:
+    if not problem.robot_kind.single_integrator:
         kwargs.setdefault("fields_fn", analytic_operators(problem).fields)
     if "start_policies" not in kwargs:  # the reference starts from every baseline's trajectory
         kwargs["start_policies"] = [make_baseline(b, problem, **ctx.options(b))

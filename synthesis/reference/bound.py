@@ -199,7 +199,7 @@ def needs_transcription(problem: Any, fields_fn: FieldsFn | None = None,
     """Whether the reference of ``problem`` may need the numerical transcription (seconds per
     initial state): the closed form does not apply to its structure, or hard obstacles may
     block the straight paths. A property of the problem, not of its initial states."""
-    if hard_regions(problem) or (fields_fn is None and problem.robot_kind.order != 1):
+    if hard_regions(problem) or (fields_fn is None and not problem.robot_kind.single_integrator):
         return True
     T = np.inf if horizon is None else float(horizon)
     return closed_form_center(problem, default_fields(problem, fields_fn), T) is None

@@ -55,7 +55,7 @@ def default_fields(problem: Any, fields_fn: FieldsFn | None) -> FieldsFn:
     """``fields_fn``, else the single integrator's for a velocity robot."""
     if fields_fn is not None:
         return fields_fn
-    if problem.robot_kind.order == 1:
+    if problem.robot_kind.single_integrator:
         return single_integrator(problem.box.n).fields
     raise DensnavError(
         f"reference: robot {problem.robot!r} ({problem.robot_kind.name}) has no built-in model; "
