@@ -11,6 +11,7 @@ them in small GEMMs over preallocated, aligned buffers.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,16 +156,7 @@ class MomentEngine:
         built once per block size (:meth:`_plan`; numpy's per-call overhead was about a tenth
         of the time).
         """
-        N = X.shape[0]
-        if N == 0:
-            return
-        step = -(-N // -(-N // self.rows))
-        for s in range(0, N, step):
-            r = min(step, N - s)
-            plan = self._plan(r)
-            self._tables(plan, X[s:s + r])
-            self._weights(plan, U[s:s + r], Xdot[s:s + r])
-            self._products(plan)
+        for _, _, plan in self._blocks(X, U, Xdot):
             for (r0, r1), a, c, out, a_tail, c_tail in plan.gemm:
                 if out is not None:  # the equal K-slices in one stacked call
                     np.matmul(a, c, out=out)
@@ -186,11 +178,23 @@ class MomentEngine:
         The same blocks and buffers as :meth:`add_moments`; each segment's part of a block is
         one GEMM ``phi[:, a:b] @ w[a:b]`` (per-episode statistics for the episode bootstrap).
         """
+        ends = np.asarray(ends, dtype=np.int64)
+        starts = np.concatenate([[0], ends[:-1]])
+        for s, r, plan in self._blocks(X, U, Xdot):
+            phi, w = self._buf[:, :r], plan.w_sample_major
+            for k in range(int(np.searchsorted(ends, s, side="right")), ends.size):
+                a, b = max(int(starts[k]), s) - s, min(int(ends[k]), s + r) - s
+                if a >= r:
+                    break
+                out[target[k]] += phi[:, a:b] @ w[a:b]
+
+    def _blocks(self, X: np.ndarray, U: np.ndarray, Xdot: np.ndarray
+                ) -> Iterator[tuple[int, int, _BlockPlan]]:
+        """The equal sample blocks of the rows: ``(first row, rows, plan)`` once the block's
+        product rows and weights are in the buffers (none for no rows)."""
         N = X.shape[0]
         if N == 0:
             return
-        ends = np.asarray(ends, dtype=np.int64)
-        starts = np.concatenate([[0], ends[:-1]])
         step = -(-N // -(-N // self.rows))
         for s in range(0, N, step):
             r = min(step, N - s)
@@ -198,12 +202,7 @@ class MomentEngine:
             self._tables(plan, X[s:s + r])
             self._weights(plan, U[s:s + r], Xdot[s:s + r])
             self._products(plan)
-            phi, w = self._buf[:, :r], plan.w_sample_major
-            for k in range(int(np.searchsorted(ends, s, side="right")), ends.size):
-                a, b = max(int(starts[k]), s) - s, min(int(ends[k]), s + r) - s
-                if a >= r:
-                    break
-                out[target[k]] += phi[:, a:b] @ w[a:b]
+            yield s, r, plan
 
     def _plan(self, r: int) -> _BlockPlan:
         """The views of the buffers for a block of ``r`` samples (cached per r)."""

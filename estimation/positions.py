@@ -35,19 +35,9 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from estimation.episodes import finite_difference_rows
 
 PAIRINGS = {"end_of_hold": "next", "start_of_hold": "previous", "unknown": "same"}
-
-
-def interior_rows(episode_ends: np.ndarray) -> np.ndarray:
-    """Rows k with a predecessor and a successor in their episode (the central stencils)."""
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    n = int(ends[-1]) if ends.size else 0
-    starts = np.concatenate([[0], ends[:-1]])
-    valid = np.ones(n, dtype=bool)
-    valid[starts] = False
-    valid[ends - 1] = False
-    return np.flatnonzero(valid)
 
 
 def position_split(X: np.ndarray, n_dims: int, who: str) -> np.ndarray:
@@ -110,7 +100,7 @@ def position_differences(
             "positions-only derivatives need episodes of >= 3 rows (central differences); "
             f"the longest has {longest}"
         )
-    k = interior_rows(ends)
+    k = finite_difference_rows(int(ends[-1]), ends, "central")  # interior rows
     q0, q1, q2 = Q[k - 1], Q[k], Q[k + 1]
     v = (q2 - q0) / (2.0 * dt)
     a = (q2 - 2.0 * q1 + q0) / (dt * dt)

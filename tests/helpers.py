@@ -1,5 +1,6 @@
 """Helpers shared by the tests (a module, not collected): synthetic exact data for the
-estimation tests, and a CPU hog for the tests of results that must not depend on load."""
+estimation tests, central differences, and a CPU hog for the tests of results that must not
+depend on load."""
 
 from __future__ import annotations
 
@@ -14,6 +15,12 @@ import numpy as np
 
 from densnav_data.dataset_writer import DatasetWriter
 from densnav_data.geometry import Box
+
+
+def central_differences(f, X: np.ndarray, h: float) -> np.ndarray:
+    """``(f(X + h e_j) - f(X - h e_j)) / (2 h)`` for every coordinate j, stacked on a last axis
+    (for rows X (N, n): the finite-difference Jacobian of f, (N, ..., n))."""
+    return np.stack([(f(X + e) - f(X - e)) / (2 * h) for e in h * np.eye(X.shape[1])], axis=-1)
 
 
 def uniform_samples(rng: np.random.Generator, N: int, box: Box | None = None, m: int = 2):

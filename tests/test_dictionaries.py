@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import central_differences
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -42,10 +43,9 @@ def test_gradients_match_finite_differences(spec):
     X = BOX.sample(np.random.default_rng(1), 20)
     G = d.grad(X)
     h = 1e-6
+    FD = central_differences(d.eval, X, h)
     for j in range(2):
-        e = np.zeros(2)
-        e[j] = h
-        fd = (d.eval(X + e) - d.eval(X - e)) / (2 * h)
+        fd = FD[..., j]
         # central differences: truncation O(h^2 |f'''|), rounding O(eps |f| / h)
         scale = max(np.abs(G[:, :, j]).max(), np.abs(d.eval(X)).max())
         assert np.abs(fd - G[:, :, j]).max() <= 1e-7 * scale

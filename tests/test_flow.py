@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import central_differences
 from scipy.integrate import solve_ivp
 
 from densnav import benchmark as bs
@@ -37,12 +38,7 @@ PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
 def test_field_jacobian_divergence_and_round_trip(field):
     X = GRID + 1e-3  # off the river's kinks at |y - y0| = half_width
     J = field.jacobian(X)
-    eps = 1e-6
-    for b in range(2):
-        e = np.zeros(2)
-        e[b] = eps
-        fd = (field.velocity(X + e) - field.velocity(X - e)) / (2 * eps)
-        np.testing.assert_allclose(J[:, :, b], fd, atol=1e-8)
+    np.testing.assert_allclose(J, central_differences(field.velocity, X, 1e-6), atol=1e-8)
     np.testing.assert_allclose(J[:, 0, 0] + J[:, 1, 1], 0.0, atol=1e-14)  # incompressible
     assert np.max(np.linalg.norm(field.velocity(Box.cube(2, 3).grid(201)), axis=1)) <= (
         field.peak_speed * (1 + 1e-12))
