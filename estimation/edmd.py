@@ -3,9 +3,9 @@
 Convention (CONTRACT.md): ``L_j`` (D, D) with ``(grad psi_i . f_j)(x) ~ sum_k L_j[i, k] psi_k(x)``,
 i.e. in rows ``dPsi ~ Psi(X) @ L_j.T`` for the field f_j. ``generators_`` stacks (L_0, ..., L_m).
 Derivative data comes from the dataset's ``xdot`` (MuJoCo qvel) or from finite differences of x
-inside episodes (see :func:`finite_differences` for the ZOH-aware schemes), or, for a
-mechanical system logged by its positions only, from central differences of the positions
-(:mod:`estimation.positions`, ``derivatives="positions"``).
+inside episodes (see :func:`estimation.episodes.finite_differences` for the ZOH-aware
+schemes), or, for a mechanical system logged by its positions only, from central differences of
+the positions (:mod:`estimation.positions`, ``derivatives="positions"``).
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ class GeneratorEDMD:
         the rows holding q or (q, v) of which only q is used; :mod:`estimation.positions`).
     difference
         Finite-difference scheme: ``"auto"`` (backward for ZOH end-of-hold logs, else central),
-        ``"backward"`` or ``"central"`` (see :func:`finite_differences`).
+        ``"backward"`` or ``"central"`` (see :func:`estimation.episodes.finite_differences`).
     method
         Accumulation engine (``"auto"``, ``"moments"``, ``"direct"``; see estimation.statistics).
     chunk_rows

@@ -114,8 +114,9 @@ def simulate_closed_loop(
         fills a control period.
     substeps
         Physics steps per control period (overrides ``timestep``: timestep = control_dt/substeps).
-        With neither given, :func:`physics_resolution` decides (the robot's own timestep unless
-        one step per period is measured exact); ``settings["physics"]`` records it and why.
+        With neither given, :func:`sim.physics.physics_resolution` decides (the robot's own
+        timestep unless one step per period is measured exact); ``settings["physics"]`` records
+        it and why.
 
     Returns
     -------
