@@ -20,6 +20,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from densnav_data.flows import FlowField, River, Vortex, parse_flow
 from estimation.dictionaries import Dictionary
 from estimation.quadrature import Quadrature
 
@@ -114,7 +115,44 @@ def double_integrator(
     return VectorFieldOperators(fields, 2 * n_pos, n_pos, name="analytic:double-integrator")
 
 
+def flow_operators(field: FlowField) -> VectorFieldOperators:
+    """The robot in a flow, ``x' = w(x) + u``: f_0 = w (the current), f_j = e_j (2-D)."""
+
+    def fields(X: np.ndarray) -> np.ndarray:
+        F = np.zeros((X.shape[0], 3, 2))
+        F[:, 0, :] = field.velocity(X)
+        F[:, 1:, :] = np.eye(2)
+        return F
+
+    return VectorFieldOperators(fields, 2, 2, name=f"analytic:flow-{field.spec}")
+
+
 ANALYTIC_MODELS: dict[str, Callable[[], VectorFieldOperators]] = {
     "analytic:single-integrator": single_integrator,
     "analytic:double-integrator": double_integrator,
+    "analytic:flow-vortex": lambda: flow_operators(Vortex()),
+    "analytic:flow-river": lambda: flow_operators(River()),
 }
+
+
+FLOW_PREFIX = "analytic:flow-"
+
+
+def analytic_model(name: str) -> VectorFieldOperators:
+    """An analytic model by name: a key of :data:`ANALYTIC_MODELS`, or
+    ``analytic:flow-SPEC`` for any current (``SPEC`` as in :func:`densnav_data.flows.parse_flow`,
+    e.g. ``analytic:flow-vortex:strength=1.5,core=0.4``).
+
+    Raises
+    ------
+    DensnavError
+        An unknown name or a bad flow spec.
+    """
+    if name in ANALYTIC_MODELS:
+        return ANALYTIC_MODELS[name]()
+    if name.startswith(FLOW_PREFIX):
+        return flow_operators(parse_flow(name[len(FLOW_PREFIX):]))
+    raise DensnavError(
+        f"unknown analytic model {name!r}; known: {sorted(ANALYTIC_MODELS)} or "
+        f"{FLOW_PREFIX}SPEC"
+    )

@@ -7,6 +7,10 @@ attribute, so the function is not re-exported here).
 
 from sim.collect import CollectResult
 from sim.excitation import Excitation, InitialStates, episode_rngs
+from sim.flow import FlowForcing
+from sim.noise import NoiseModel
+from sim.physics import physics_resolution
 from sim.robots import Robot, load_robot
 
-__all__ = ["CollectResult", "Excitation", "InitialStates", "Robot", "episode_rngs", "load_robot"]
+__all__ = ["CollectResult", "Excitation", "FlowForcing", "InitialStates", "NoiseModel", "Robot",
+           "episode_rngs", "load_robot", "physics_resolution"]

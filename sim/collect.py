@@ -12,6 +12,10 @@ thread. Episode ``k`` draws everything from its own RNG stream (``SeedSequence(s
 leaves the domain box is truncated before its first sample outside it (an episode whose first
 sample is already outside is dropped and counted). Ctrl-C (SIGINT) stops after the current batch
 and closes the store as a valid dataset (``status = "interrupted"``).
+
+A robot in a flow (``robot.flow``) is stepped one physics step per ``rollout`` call, the
+current's force recomputed between steps (:mod:`sim.flow`); a :class:`~sim.noise.NoiseModel`
+adds sensor noise to the logged rows and input noise to what the actuators receive.
 """
 
 from __future__ import annotations
@@ -33,10 +37,15 @@ from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from densnav_data.provenance import provenance
 from sim.excitation import Excitation, InitialStates, episode_rngs
+from sim.flow import FLOW_CONTROL_SPEC, FlowForcing
+from sim.noise import NoiseModel
 from sim.robots import Robot, load_robot
 
 DEFAULT_CONTROL_DT = 0.05
 DEFAULT_BATCH = 128
+FLOW_FORCING = (
+    "qfrc_applied = c w(q + h/2 (u + w(q))) set before every physics step h (sim.flow)"
+)
 
 
 def available_cores() -> int:
@@ -131,6 +140,44 @@ def prepare_batch(
     return X0, U
 
 
+def rollout_periods(
+    pool: mujoco.rollout.Rollout,
+    robot: Robot,
+    datas: list,
+    S0: np.ndarray,
+    U: np.ndarray,
+    substeps: int,
+) -> np.ndarray:
+    """Full states (count, n_steps, n_full) at the end of each control period.
+
+    Inputs ``U (count, n_steps, m)`` are held over ``substeps`` physics steps each. Without a
+    current: one ``rollout`` call for the whole batch. With ``robot.flow``: one call per physics
+    step, ``qfrc_applied`` recomputed in between by :class:`~sim.flow.FlowForcing`.
+    """
+    model = robot.model
+    warmstart = np.zeros((1, model.nv))
+    if robot.flow is None:
+        control = np.repeat(U, substeps, axis=1)
+        state, _ = pool.rollout(model, datas, S0, control, initial_warmstart=warmstart)
+        return state[:, substeps - 1 :: substeps, :]
+    forcing = FlowForcing.for_robot(robot)
+    qpos = robot.slices["qpos"]
+    count, n_steps, m = U.shape
+    out = np.empty((count, n_steps, S0.shape[1]))
+    control = np.empty((count, 1, m + model.nv))
+    step = np.empty((count, 1, S0.shape[1]))
+    S = S0
+    for k in range(n_steps):
+        control[:, 0, :m] = U[:, k]
+        for _ in range(substeps):
+            control[:, 0, m:] = forcing.qfrc(S[:, qpos], U[:, k], robot.timestep)
+            pool.rollout(model, datas, S, control, control_spec=FLOW_CONTROL_SPEC,
+                         initial_warmstart=warmstart, state=step)
+            S = step[:, 0].copy()
+        out[:, k] = S
+    return out
+
+
 def collect(
     out: str | Path,
     robot: Robot | str = "velocity",
@@ -147,6 +194,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     chunk_rows: int = CHUNK_ROWS,
+    noise: NoiseModel | None = None,
 ) -> CollectResult:
     """Collect ``n_episodes`` open-loop episodes of ``n_steps`` control periods into ``out``.
 
@@ -179,6 +227,9 @@ def collect(
         Show a tqdm progress bar.
     chunk_rows
         Rows per zarr chunk / writer buffer.
+    noise
+        Sensor and input noise (:class:`~sim.noise.NoiseModel`; default none), seeded by
+        ``seed`` per episode.
 
     Returns
     -------
@@ -205,6 +256,12 @@ def collect(
         raise DensnavError(f"excitation has {excitation.m} inputs, robot has {robot.n_inputs}")
     initial = InitialStates(box) if initial is None else initial
     initial.box.check_dim(robot.n_state, "initial states box")
+    noise = NoiseModel() if noise is None else noise
+    for name, std, width in (("x_std", noise.x_std, robot.n_state),
+                             ("xdot_std", noise.xdot_std, robot.n_state),
+                             ("u_std", noise.u_std, robot.n_inputs)):
+        if std is not None and len(std) != width:
+            raise DensnavError(f"noise: {name} has {len(std)} values, robot has {width} columns")
 
     settings = {
         "n_episodes": int(n_episodes),
@@ -236,7 +293,10 @@ def collect(
             "sampling": "end_of_hold",
             "control_hold": "zero_order",
             "xdot_source": xdot_source,
-            "truncation": "episodes end before their first sample outside the domain",
+            "truncation": "episodes end before their first sample outside the domain (of the "
+            "true state)",
+            "noise": noise.to_dict() if noise.active else None,
+            "flow_forcing": None if robot.flow is None else FLOW_FORCING,
             "collection": settings,
             "provenance": provenance(**settings),
         },
@@ -244,7 +304,6 @@ def collect(
 
     model = robot.model
     datas = [mujoco.MjData(model) for _ in range(threads)]
-    warmstart = np.zeros((1, model.nv))
     n_trunc = n_drop = 0
     interrupted = False
     done = 0
@@ -260,15 +319,14 @@ def collect(
                     robot, excitation, initial, seed, done, count, n_steps, control_dt
                 )
                 S0 = robot.mj_from_state(X0)
-                control = np.repeat(U, substeps, axis=1)
-                state, _ = pool.rollout(model, datas, S0, control, initial_warmstart=warmstart)
-                S = state[:, substeps - 1 :: substeps, :]
+                Ua = noise.applied_inputs(U, seed, done, robot.u_min, robot.u_max)
+                S = rollout_periods(pool, robot, datas, S0, Ua, substeps)
                 X = robot.state_from_mj(S)
                 if robot.state_kind == "position":
                     Xdot = robot.qvel_from_mj(S)
                 else:
                     Xdot = robot.xdot_from_mj(
-                        S.reshape(-1, S.shape[-1]), U.reshape(-1, U.shape[-1])
+                        S.reshape(-1, S.shape[-1]), Ua.reshape(-1, Ua.shape[-1])
                     ).reshape(X.shape)
                 inside = box.contains(X.reshape(-1, robot.n_state)).reshape(count, n_steps)
                 for i in range(count):
@@ -278,7 +336,8 @@ def collect(
                     if length == 0:
                         n_drop += 1
                         continue
-                    writer.append_episode(X[i, :length], U[i, :length], Xdot[i, :length])
+                    x, xd = noise.sensor(X[i, :length], Xdot[i, :length], seed, done + i)
+                    writer.append_episode(x, U[i, :length], xd)
                 done += count
                 bar.update(count)
                 if stop.requested and done < n_episodes:

@@ -99,9 +99,10 @@ class BarrierFilter:
         if alpha <= 0 or margin < 0:
             raise DensnavError(f"safety filter: alpha must be > 0 and margin >= 0, got "
                                f"alpha={alpha}, margin={margin}")
-        if problem.robot_kind.order != 1:
+        if not problem.robot_kind.single_integrator:
             raise DensnavError("safety filter: the barrier condition n . u >= -alpha h is for "
-                               "the velocity robot (x' = u); the force robot is not supported")
+                               "the velocity robot (x' = u); the "
+                               f"{problem.robot_kind.name} robot is not supported")
         hard = [region for region in problem.unsafe if float(region.gamma) == 0.0]
         self.names = [region.name for region in hard]
         self.obstacles = [region.shape for region in hard]

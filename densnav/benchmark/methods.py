@@ -125,7 +125,7 @@ def _paper_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcom
 
 def data_operators(problem: Any, ctx: BenchContext,
                     opts: dict[str, Any]) -> tuple[Any, str]:
-    """Fitted operators of the shipped dataset for ``problem`` (the densnav-data fit), or
+    """Fitted operators of the shipped dataset for ``problem`` (the fit the data-driven methods share), or
     ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
     dataset = opts.pop("dataset", ctx.settings.dataset)
     if not Path(dataset).exists():
@@ -186,7 +186,7 @@ def _paper_absorbing(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodO
     """Data-driven stabilising synthesis, mechanism (a) defaults (absorbing ball r = 0.3,
     Rantzer multiplier eps = 0.01)."""
     opts = ctx.options("paper-absorbing")
-    if problem.box.n != 2 or problem.robot_kind.order != 1:
+    if problem.box.n != 2 or not problem.robot_kind.single_integrator:
         return MethodOutcome(status=f"n/a: mechanism (a) needs the 2-D velocity robot "
                                     f"(robot {problem.robot!r}, n={problem.box.n})")
     if int(getattr(problem, "max_order", 1)) != 1:
@@ -239,7 +239,7 @@ for _name in ("proportional", "potential-field", "density-feedback"):
 def _hard_velocity_problem(problem: Any) -> bool:
     """Whether the problem has hard unsafe sets and a velocity robot (the barrier filter's
     case)."""
-    return (problem.robot_kind.order == 1
+    return (problem.robot_kind.single_integrator
             and any(float(r.gamma) == 0.0 for r in (problem.unsafe or [])))
 
 
@@ -277,7 +277,7 @@ def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome
     n_ref = min(ctx.settings.n_reference or X0.shape[0], X0.shape[0])
     t0 = time.perf_counter()
     kwargs: dict[str, Any] = {"horizon": None, **ctx.options("reference")}
-    if problem.robot_kind.order != 1:
+    if not problem.robot_kind.single_integrator:
         kwargs.setdefault("fields_fn", analytic_operators(problem).fields)
     if "start_policies" not in kwargs:  # from every baseline's and admissible method's path
         kwargs["start_policies"] = [make_baseline(b, problem, **ctx.options(b))

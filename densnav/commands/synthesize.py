@@ -51,8 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--model", required=True,
-                   help="operator-model file, or analytic:single-integrator, "
-                        "analytic:double-integrator, analytic:flow-...")
+                   help="operator-model file, analytic:single-integrator, "
+                        "analytic:double-integrator, analytic:flow-vortex, analytic:flow-river "
+                        "or analytic:flow-SPEC (a current, e.g. flow-vortex:strength=1.5)")
     p.add_argument("--out", required=True, help="controller artifact to write (.npz)")
     p.add_argument("--method", default=None, choices=sorted(SYNTHESIS_METHODS),
                    help="synthesis method (default: the problem's [synthesis] method, else "

@@ -24,7 +24,8 @@ import time  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sim.batched import BatchedRobot, simulate_closed_loop, simulate_loop_reference  # noqa: E402
+from sim.batched import simulate_closed_loop, simulate_loop_reference  # noqa: E402
+from sim.batched_robot import BatchedRobot  # noqa: E402
 from sim.robots import load_robot  # noqa: E402
 from synthesis.controller import DensityController  # noqa: E402
 
