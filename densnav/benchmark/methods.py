@@ -125,8 +125,8 @@ def _paper_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcom
 
 def data_operators(problem: Any, ctx: BenchContext,
                     opts: dict[str, Any]) -> tuple[Any, str]:
-    """Fitted operators of the shipped dataset for ``problem`` (the fit the data-driven methods share), or
-    ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
+    """Fitted operators of the shipped dataset for ``problem`` (the fit every data-driven
+    method shares), or ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
     dataset = opts.pop("dataset", ctx.settings.dataset)
     if not Path(dataset).exists():
         return None, f"n/a: dataset {dataset} not found"
