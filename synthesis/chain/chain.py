@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from densnav_data.errors import DensnavError
 from synthesis.chain.grid import CellGrid
@@ -211,6 +212,19 @@ class ControlledChain:
         r = np.nan_to_num(rho)
         return [float(r @ np.einsum("na,na->n", policy.weights, c.weights))
                 for c in self.constraints]
+
+    def recurrent_cells(self, policy: Policy) -> np.ndarray:
+        """(N,) cells of the closed classes of ``policy``'s chain (strongly connected sets no
+        transition leaves): where the chain stays once it arrives, i.e. where it parks."""
+        A = self.operator(policy)
+        G = (A - sp.diags(A.diagonal())).tocsr()
+        n, labels = connected_components(G, directed=True, connection="strong")
+        rows, cols = G.nonzero()
+        leaves = np.zeros(n, dtype=bool)
+        leaves[labels[rows][labels[rows] != labels[cols]]] = True
+        out = np.zeros(self.grid.n_cells, dtype=bool)
+        out[self.live_cells] = ~leaves[labels]
+        return out
 
     def upper_bound(self) -> float:
         """The trivial bound ``(sum_i d_i) max_i b_i / lambda``."""

@@ -225,11 +225,13 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
 def _lookahead(chain: ControlledChain, policy: Policy, V: np.ndarray, fields: Callable,
                hold: float) -> Lookahead | None:
     """The one-period lookahead of a sampled controller (:mod:`synthesis.chain.lookahead`):
-    on cells within one period's travel of a blocked cell or of a parking cell."""
+    on cells within one period's travel of a blocked cell or of a parking cell (a cell of a
+    closed class of the policy's chain: a stationary cell, or the few cells a drift keeps the
+    chain cycling in)."""
     if hold <= 0:
         return None
     grid = chain.grid
-    parking = chain.live & (chain.out_rates(policy).sum(axis=1) == 0.0)
+    parking = chain.recurrent_cells(policy)
     reach = hold * speed_bounds(fields, grid, chain.rates.u_max)
     zone = lookahead_zone(grid, parking | ~chain.live, reach)
     F = np.zeros((grid.n_cells, chain.n_inputs + 1, grid.n_dims))
