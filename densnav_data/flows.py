@@ -38,6 +38,17 @@ class FlowField:
     """Base of the flow fields: ``velocity(X) -> (N, 2)``, ``jacobian(X) -> (N, 2, 2)``."""
 
     kind: ClassVar[str] = ""
+    #: the parameter that must be > 0 (a length scale); every parameter must be finite
+    positive: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        if not all(np.isfinite(v) for k, v in values.items() if k != self.positive):
+            raise DensnavError(f"{self.kind}: parameters must be finite, got {self}")
+        scale = values.get(self.positive)
+        if scale is not None and not (np.isfinite(scale) and scale > 0):
+            raise DensnavError(f"{self.kind}: {self.positive} must be a finite number > 0, "
+                               f"got {scale!r}")
 
     def velocity(self, X: np.ndarray) -> np.ndarray:
         """Current w at the rows of X (positions in the first two columns), (N, 2)."""
@@ -66,16 +77,11 @@ class Vortex(FlowField):
     """Gaussian-core vortex (see the module docstring)."""
 
     kind: ClassVar[str] = "vortex"
+    positive: ClassVar[str] = "core"
     strength: float = 2.0
     core: float = 0.5
     cx: float = 0.0
     cy: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.strength) and np.isfinite(self.cx) and np.isfinite(self.cy)):
-            raise DensnavError(f"vortex: parameters must be finite, got {self}")
-        if not (np.isfinite(self.core) and self.core > 0):
-            raise DensnavError(f"vortex: core must be a finite number > 0, got {self.core!r}")
 
     def _parts(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x, y = _positions(X, "vortex")
@@ -108,17 +114,10 @@ class River(FlowField):
     """Parabolic channel flow along x (see the module docstring)."""
 
     kind: ClassVar[str] = "river"
+    positive: ClassVar[str] = "half_width"
     speed: float = 0.6
     half_width: float = 1.0
     y0: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.speed) and np.isfinite(self.y0)):
-            raise DensnavError(f"river: parameters must be finite, got {self}")
-        if not (np.isfinite(self.half_width) and self.half_width > 0):
-            raise DensnavError(
-                f"river: half_width must be a finite number > 0, got {self.half_width!r}"
-            )
 
     def velocity(self, X: np.ndarray) -> np.ndarray:
         _, y = _positions(X, "river")

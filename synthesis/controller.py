@@ -16,12 +16,12 @@ import numpy as np
 
 from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
-from densnav_data.provenance import provenance as make_provenance
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from synthesis.actuation import saturate
+from synthesis.feedback import FeedbackRecord
 
 
-class DensityController:
+class DensityController(FeedbackRecord):
     """Feedback ``u(x) = sat(rho_bar(x) / max(rho(x), floor))``; a densnav policy.
 
     Parameters
@@ -68,17 +68,8 @@ class DensityController:
         if not floor > 0:
             raise DensnavError(f"controller: floor must be > 0, got {floor}")
         self.floor = float(floor)
-        self.n_inputs = self.rho_bar.shape[0]
-        um = np.broadcast_to(np.asarray(u_max, dtype=float).reshape(-1), (self.n_inputs,)).copy()
-        if np.any(um <= 0):
-            raise DensnavError(f"controller: u_max must be > 0, got {u_max}")
-        self.u_max_vector = um
-        self.u_max = float(um[0]) if np.all(um == um[0]) else um
-        self.problem = dict(problem or {})
-        self.objective_predicted = (None if objective_predicted is None
-                                    else float(objective_predicted))
-        self.provenance = dict(provenance or {})
-        self.info = dict(info or {})
+        self._set_record("controller", self.rho_bar.shape[0], u_max, problem,
+                         objective_predicted, provenance, info)
         self._coef = np.vstack([self.rho[None, :], self.rho_bar]).T  # (D, 1 + m)
 
     @property
@@ -109,13 +100,7 @@ class DensityController:
             "dictionary": self.dictionary.to_dict(),
             "dictionary_spec": self.dictionary.spec,
             "floor": self.floor,
-            "u_max": self.u_max_vector.tolist(),
-            "n_inputs": self.n_inputs,
-            "problem": self.problem,
-            "objective_predicted": self.objective_predicted,
-            "provenance": self.provenance or make_provenance(),
-            "info": self.info,
-        }
+        } | self._record_header()
         return write_artifact(path, "controller", header,
                               {"rho": self.rho, "rho_bar": self.rho_bar}, overwrite=overwrite)
 

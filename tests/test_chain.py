@@ -7,8 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import VectorFieldOperators, double_integrator, single_integrator
 from estimation.quadrature import box_quadrature
 from synthesis.chain.build import build_chain
@@ -22,7 +25,8 @@ from synthesis.chain.synthesize import synthesize_chain
 from synthesis.problem import NavigationProblem
 from synthesis.reference import closed_form_single_integrator
 
-SUITE = Path(__file__).resolve().parent.parent / "synthesis" / "problems" / "suite"
+ROOT = Path(__file__).resolve().parent.parent
+SUITE = ROOT / "synthesis" / "problems" / "suite"
 
 
 def suite(name: str) -> NavigationProblem:
@@ -191,3 +195,18 @@ def test_vector_fields_with_nan_are_refused():
     ops = VectorFieldOperators(lambda X: np.full((X.shape[0], 3, 2), np.nan), 2, 2, name="bad")
     with pytest.raises(DensnavError, match="NaN or Inf at the cell faces"):
         synthesize_chain(suite("u-trap"), ops, cells=16)
+
+
+@pytest.mark.parametrize("name", ["u-trap", "example2-wide"])
+def test_data_driven_value_is_within_half_a_percent_of_the_model(name):
+    """The chain on the vector fields fitted from the shipped MuJoCo dataset (legendre:8, drift
+    fitted too) predicts the analytic model's value to 0.5 % (the target; measured 2e-15: the
+    velocity actuator's logged qvel is u to rounding, so the fit recovers x' = u exactly)."""
+    ds = TrajectoryDataset.open(ROOT / "datasets" / "velocity-robot.zarr")
+    est = GeneratorEDMD("legendre:8", fit_drift=True, derivatives="xdot").fit_dataset(ds)
+    fitted = OperatorModel.from_estimator(est).operators("fields")
+    p = suite(name)
+    data = synthesize_chain(p, fitted, cells=64, hold=0.0)
+    model = synthesize_chain(p, single_integrator(2), cells=64, hold=0.0)
+    rel = abs(data.objective_predicted - model.objective_predicted) / model.objective_predicted
+    assert rel <= 5e-3

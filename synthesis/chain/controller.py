@@ -27,15 +27,16 @@ from scipy.interpolate import RegularGridInterpolator
 
 from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
-from densnav_data.provenance import provenance as make_provenance
+from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.lookahead import Lookahead
+from synthesis.feedback import FeedbackRecord
 
 KIND = "chain_controller"
 INTERPOLATIONS = ("cell", "multilinear")
 
 
-class ChainController:
+class ChainController(FeedbackRecord):
     """Feedback ``u(x)`` read from per-cell controls (see the module docstring).
 
     Parameters
@@ -69,12 +70,8 @@ class ChainController:
         if not np.all(np.isfinite(U)):
             raise DensnavError("chain controller: controls hold NaN or Inf")
         self.controls = U
-        self.n_inputs = U.shape[1]
-        um = np.broadcast_to(np.asarray(u_max, dtype=float).reshape(-1), (self.n_inputs,)).copy()
-        if np.any(~(um > 0)):
-            raise DensnavError(f"chain controller: u_max must be > 0, got {u_max}")
-        self.u_max_vector = um
-        self.u_max = float(um[0]) if np.all(um == um[0]) else um
+        self._set_record("chain controller", U.shape[1], u_max, problem, objective_predicted,
+                         provenance, info)
         if interpolation not in INTERPOLATIONS:
             raise DensnavError(f"chain controller: interpolation must be one of "
                                f"{INTERPOLATIONS}, got {interpolation!r}")
@@ -86,11 +83,6 @@ class ChainController:
         self.exact = (np.zeros(N, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(N))
         self.lookahead = lookahead
-        self.problem = dict(problem or {})
-        self.objective_predicted = (None if objective_predicted is None
-                                    else float(objective_predicted))
-        self.provenance = dict(provenance or {})
-        self.info = dict(info or {})
         self._interp = RegularGridInterpolator(
             grid.axes(), U.reshape(*grid.shape, self.n_inputs), method="linear",
             bounds_error=False, fill_value=None)
@@ -118,10 +110,9 @@ class ChainController:
         if self.lookahead is not None:
             rows = np.flatnonzero(self.lookahead.zone[cell])
             if rows.size:
-                U[rows] = self.lookahead.controls(X[rows], np.clip(U[rows], -self.u_max_vector,
-                                                                   self.u_max_vector),
+                U[rows] = self.lookahead.controls(X[rows], saturate(U[rows], self.u_max_vector),
                                                   self.u_max_vector)
-        U = np.clip(U, -self.u_max_vector, self.u_max_vector)
+        U = saturate(U, self.u_max_vector)
         return U[0] if single else U
 
     def with_interpolation(self, interpolation: str) -> ChainController:
@@ -140,13 +131,7 @@ class ChainController:
             "grid": self.grid.to_dict(),
             "interpolation": self.interpolation,
             "hold": None if self.lookahead is None else self.lookahead.hold,
-            "u_max": self.u_max_vector.tolist(),
-            "n_inputs": self.n_inputs,
-            "problem": self.problem,
-            "objective_predicted": self.objective_predicted,
-            "provenance": self.provenance or make_provenance(),
-            "info": self.info,
-        }
+        } | self._record_header()
         arrays = {"controls": self.controls, "value": self.value, "occupancy": self.occupancy,
                   "exact": self.exact.astype(np.uint8)}
         if self.lookahead is not None:

@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
-from scipy.ndimage import maximum_filter
+from scipy.ndimage import distance_transform_cdt, maximum_filter
 
+from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
 
 #: candidate control values per input (a tensor grid over the box)
@@ -68,6 +69,7 @@ class Lookahead:
     def __post_init__(self) -> None:
         self._V = RegularGridInterpolator(self.grid.axes(), self.values.reshape(self.grid.shape),
                                           method="linear", bounds_error=False, fill_value=None)
+        self._clearance = blocked_clearance(self.grid, self.blocked)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"lookahead_values": self.values, "lookahead_blocked": self.blocked.astype(np.uint8),
@@ -85,10 +87,9 @@ class Lookahead:
 
     def _landing(self, X: np.ndarray, F0: np.ndarray, F: np.ndarray) -> np.ndarray:
         """(R, P, m) least-squares controls landing on each parking cell from each row."""
-        G = np.einsum("rmn,rkn->rmk", F, F)
-        Ginv = np.linalg.pinv(G)
+        pinv = np.linalg.pinv(F @ F.transpose(0, 2, 1)) @ F  # (R, m, n)
         rhs = (self.parking[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
-        return np.einsum("rmk,rkn,rpn->rpm", Ginv, F, rhs)
+        return rhs @ pinv.transpose(0, 2, 1)
 
     def controls(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
         """The lookahead controls (R, m) for the rows of X (all in the zone)."""
@@ -99,8 +100,8 @@ class Lookahead:
         axes = [np.linspace(-u, u, LEVELS) for u in u_max]
         grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
         cand = np.concatenate([np.broadcast_to(grid_u, (R, *grid_u.shape)), U_chain[:, None, :],
-                               np.clip(self._landing(X, F0, F), -u_max, u_max)], axis=1)
-        D = (F0[:, None, :] + np.einsum("rcm,rmn->rcn", cand, F)) * self.hold  # (R, C, n)
+                               saturate(self._landing(X, F0, F), u_max)], axis=1)
+        D = (F0[:, None, :] + cand @ F) * self.hold  # (R, C, n)
         end = X[:, None, :] + D
         clear = self._clear(X, D)
         V = self._V(np.clip(end, self.grid.box.lo_array, self.grid.box.hi_array).reshape(-1, n))
@@ -112,16 +113,36 @@ class Lookahead:
         return out
 
     def _clear(self, X: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """(R, C): the chord from X along D avoids blocked cells and the outside."""
-        steps = int(np.ceil(np.max(np.abs(D) / (0.5 * self.grid.h), initial=0.0))) + 1
+        """(R, C): the chord from X along D avoids blocked cells and the outside.
+
+        The box is convex, so a chord from an inside point stays inside iff its end does; a
+        row whose chords all end fewer cells away (per axis) than its cell's clearance to the
+        nearest blocked cell cannot meet one, and only its ends are checked (rows outside the
+        box take the full check)."""
         lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
-        ok = np.ones(D.shape[:2], dtype=bool)
+        ok = np.all((X[:, None, :] + D >= lo) & (X[:, None, :] + D <= hi), axis=2)
+        reach = np.max(np.ceil(np.max(np.abs(D), axis=1) / self.grid.h), axis=1) + 1  # (R,)
+        outside = ~np.all((X >= lo) & (X <= hi), axis=1)
+        near = np.flatnonzero((reach >= self._clearance[self.grid.cell_of(X)]) | outside)
+        if near.size == 0:
+            return ok
+        Xn, Dn = X[near], D[near]
+        steps = int(np.ceil(np.max(np.abs(Dn) / (0.5 * self.grid.h), initial=0.0))) + 1
         for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
-            P = X[:, None, :] + s * D
+            P = Xn[:, None, :] + s * Dn
             inside = np.all((P >= lo) & (P <= hi), axis=2)
-            cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(ok.shape)
-            ok &= inside & ~self.blocked[cells]
+            cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(Dn.shape[:2])
+            ok[near] &= inside & ~self.blocked[cells]
         return ok
+
+
+def blocked_clearance(grid: CellGrid, blocked: np.ndarray) -> np.ndarray:
+    """(N,) chessboard distance, in cells, from each cell to the nearest blocked cell (inf
+    where there is none; 0 on blocked cells)."""
+    if not np.any(blocked):
+        return np.full(grid.n_cells, np.inf)
+    free = ~np.asarray(blocked, dtype=bool).reshape(grid.shape)
+    return distance_transform_cdt(free, metric="chessboard").ravel().astype(float)
 
 
 def lookahead_zone(grid: CellGrid, targets: np.ndarray, reach: np.ndarray) -> np.ndarray:
