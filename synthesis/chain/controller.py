@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import RegularGridInterpolator
 
 from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
@@ -83,9 +82,6 @@ class ChainController(FeedbackRecord):
         self.exact = (np.zeros(N, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(N))
         self.lookahead = lookahead
-        self._interp = RegularGridInterpolator(
-            grid.axes(), U.reshape(*grid.shape, self.n_inputs), method="linear",
-            bounds_error=False, fill_value=None)
 
     @property
     def n_dims(self) -> int:
@@ -106,7 +102,7 @@ class ChainController(FeedbackRecord):
         if self.interpolation == "multilinear":
             blend = ~self.exact[cell]
             lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
-            U[blend] = self._interp(np.clip(X[blend], lo, hi))
+            U[blend] = self.grid.interpolate(self.controls, np.clip(X[blend], lo, hi))
         if self.lookahead is not None:
             rows = np.flatnonzero(self.lookahead.zone[cell])
             if rows.size:

@@ -131,6 +131,33 @@ class CellGrid:
         k = np.clip(k, 0, np.asarray(self.shape) - 1)
         return np.ravel_multi_index(tuple(k.T), self.shape)
 
+    def interpolate(self, values: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Multilinear interpolation of per-cell ``values`` (N,) or (N, k) between the cell
+        centres at the rows of X (R, n), extrapolated linearly in the outer half cells (as
+        ``scipy.interpolate.RegularGridInterpolator(..., fill_value=None)``, without its
+        per-call overhead). Returns (R,) or (R, k)."""
+        X = np.asarray(X, dtype=float)
+        shape = np.asarray(self.shape)
+        t = (X - self.box.lo_array) / self.h - 0.5  # position in centre-index units
+        i0 = np.clip(np.floor(t).astype(np.int64), 0, shape - 2)
+        f = t - i0
+        strides = np.concatenate([np.cumprod(shape[::-1])[-2::-1], [1]]).astype(np.int64)
+        base = i0 @ strides
+        V = np.asarray(values)
+        out = None
+        for corner in range(1 << self.n_dims):
+            w = np.ones(X.shape[0])
+            idx = base.copy()
+            for d in range(self.n_dims):
+                if corner >> (self.n_dims - 1 - d) & 1:
+                    w = w * f[:, d]
+                    idx += strides[d]
+                else:
+                    w = w * (1.0 - f[:, d])
+            term = V[idx] * (w if V.ndim == 1 else w[:, None])
+            out = term if out is None else out + term
+        return out
+
     def neighbours(self) -> np.ndarray:
         """(N, 2n) flat index of the neighbour across each face (:func:`slot` order), -1
         where the face is a face of the box."""

@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import RegularGridInterpolator
 from scipy.ndimage import distance_transform_cdt, maximum_filter
 
 from synthesis.actuation import saturate
@@ -67,8 +66,6 @@ class Lookahead:
     hold: float
 
     def __post_init__(self) -> None:
-        self._V = RegularGridInterpolator(self.grid.axes(), self.values.reshape(self.grid.shape),
-                                          method="linear", bounds_error=False, fill_value=None)
         self._clearance = blocked_clearance(self.grid, self.blocked)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -87,7 +84,7 @@ class Lookahead:
 
     def _landing(self, X: np.ndarray, F0: np.ndarray, F: np.ndarray) -> np.ndarray:
         """(R, P, m) least-squares controls landing on each parking cell from each row."""
-        pinv = np.linalg.pinv(F @ F.transpose(0, 2, 1)) @ F  # (R, m, n)
+        pinv = np.linalg.pinv(F @ F.transpose(0, 2, 1)) @ F  # (R, m, n); cheap for m <= 2
         rhs = (self.parking[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
         return rhs @ pinv.transpose(0, 2, 1)
 
@@ -104,7 +101,8 @@ class Lookahead:
         D = (F0[:, None, :] + cand @ F) * self.hold  # (R, C, n)
         end = X[:, None, :] + D
         clear = self._clear(X, D)
-        V = self._V(np.clip(end, self.grid.box.lo_array, self.grid.box.hi_array).reshape(-1, n))
+        V = self.grid.interpolate(self.values, np.clip(end, self.grid.box.lo_array,
+                                                      self.grid.box.hi_array).reshape(-1, n))
         score = np.where(clear, V.reshape(R, -1), -np.inf)
         best = np.argmax(score, axis=1)
         out = cand[np.arange(R), best]
@@ -120,20 +118,28 @@ class Lookahead:
         nearest blocked cell cannot meet one, and only its ends are checked (rows outside the
         box take the full check)."""
         lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
-        ok = np.all((X[:, None, :] + D >= lo) & (X[:, None, :] + D <= hi), axis=2)
+        ok = _inside(X[:, None, :] + D, lo, hi)
         reach = np.max(np.ceil(np.max(np.abs(D), axis=1) / self.grid.h), axis=1) + 1  # (R,)
-        outside = ~np.all((X >= lo) & (X <= hi), axis=1)
-        near = np.flatnonzero((reach >= self._clearance[self.grid.cell_of(X)]) | outside)
+        near = np.flatnonzero((reach >= self._clearance[self.grid.cell_of(X)])
+                              | ~_inside(X, lo, hi))
         if near.size == 0:
             return ok
         Xn, Dn = X[near], D[near]
         steps = int(np.ceil(np.max(np.abs(Dn) / (0.5 * self.grid.h), initial=0.0))) + 1
         for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
             P = Xn[:, None, :] + s * Dn
-            inside = np.all((P >= lo) & (P <= hi), axis=2)
             cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(Dn.shape[:2])
-            ok[near] &= inside & ~self.blocked[cells]
+            ok[near] &= _inside(P, lo, hi) & ~self.blocked[cells]
         return ok
+
+
+def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``all(lo <= P <= hi)`` over the last axis (one comparison per axis: faster than a
+    reduction over a short axis)."""
+    ok = (P[..., 0] >= lo[0]) & (P[..., 0] <= hi[0])
+    for d in range(1, P.shape[-1]):
+        ok &= (P[..., d] >= lo[d]) & (P[..., d] <= hi[d])
+    return ok
 
 
 def blocked_clearance(grid: CellGrid, blocked: np.ndarray) -> np.ndarray:
