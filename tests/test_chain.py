@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.evaluation import evaluate
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -210,3 +211,16 @@ def test_data_driven_value_is_within_half_a_percent_of_the_model(name):
     model = synthesize_chain(p, single_integrator(2), cells=64, hold=0.0)
     rel = abs(data.objective_predicted - model.objective_predicted) / model.objective_predicted
     assert rel <= 5e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["u-trap", "narrow-gap"])
+def test_no_mujoco_rollout_enters_a_hard_set(name):
+    """The held chain feedback in the MuJoCo closed loop (no safety filter) around a U and
+    through a gap: no rollout enters a hard set."""
+    p = suite(name)
+    res = synthesize_chain(p, single_integrator(2), cells=64, hold=0.1)
+    ev = evaluate(p, res.controller, n_rollouts=60, horizon=15.0, control_dt=0.1,
+                  reference_rollouts=0, progress=False)
+    assert ev.metrics["n_rollouts"] == 60
+    assert ev.metrics["unsafe_entry_fraction"] == 0.0
