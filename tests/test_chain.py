@@ -224,3 +224,29 @@ def test_no_mujoco_rollout_enters_a_hard_set(name):
                   reference_rollouts=0, progress=False)
     assert ev.metrics["n_rollouts"] == 60
     assert ev.metrics["unsafe_entry_fraction"] == 0.0
+
+
+@pytest.mark.parametrize("name", ["example2-wide", "u-trap"])
+def test_lookahead_control_is_at_least_as_good_as_every_clear_candidate(name):
+    """The held control chosen in the lookahead zone (the summit landing where it applies,
+    else the candidate search) ends where V is no lower than at the end of any admissible
+    control of a 9 x 9 grid whose chord avoids the hard sets."""
+    p = suite(name)
+    c = synthesize_chain(p, single_integrator(2), cells=64, hold=0.1).controller
+    la = c.lookahead
+    rng = np.random.default_rng(5)
+    X = p.box.sample(rng, 4000)
+    X = X[la.zone[c.grid.cell_of(X)]][:300]
+    u_max = c.u_max_vector
+    chosen = la.controls(X, np.zeros_like(X), u_max)
+    assert np.all(np.abs(chosen) <= u_max + 1e-12)
+    V_chosen = c.grid.interpolate(la.values, np.clip(X + 0.1 * chosen, c.grid.lo, c.grid.hi))
+    levels = np.linspace(-1.0, 1.0, 9)
+    for ux in levels:
+        for uy in levels:
+            u = np.array([ux, uy]) * u_max
+            chords = [X + 0.1 * s * u for s in np.linspace(0.0, 1.0, 21)[1:]]
+            blocked = np.any([la.blocked[c.grid.cell_of(P)] | ~np.all((P >= c.grid.lo)
+                              & (P <= c.grid.hi), axis=1) for P in chords], axis=0)
+            V = c.grid.interpolate(la.values, np.clip(X + 0.1 * u, c.grid.lo, c.grid.hi))
+            assert np.all(V_chosen[~blocked] >= V[~blocked] - 1e-9 * np.abs(V[~blocked]))

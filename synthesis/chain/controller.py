@@ -101,7 +101,7 @@ class ChainController(FeedbackRecord):
         U = self.controls[cell]
         if self.interpolation == "multilinear":
             blend = ~self.exact[cell]
-            lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
+            lo, hi = self.grid.lo, self.grid.hi
             U[blend] = self.grid.interpolate(self.controls, np.clip(X[blend], lo, hi))
         if self.lookahead is not None:
             rows = np.flatnonzero(self.lookahead.zone[cell])

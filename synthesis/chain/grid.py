@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,12 @@ from densnav_data.geometry import Box
 
 #: points evaluated per chunk when a function is averaged over many cells
 CHUNK_POINTS = 1 << 18
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
 
 
 def slot(d: int, side: int) -> int:
@@ -89,10 +96,20 @@ class CellGrid:
     def n_cells(self) -> int:
         return int(np.prod(self.shape))
 
-    @property
+    @cached_property
     def h(self) -> np.ndarray:
-        """Cell widths (n,)."""
-        return self.box.widths / np.asarray(self.shape)
+        """Cell widths (n,) (read-only)."""
+        return _frozen(self.box.widths / np.asarray(self.shape))
+
+    @cached_property
+    def lo(self) -> np.ndarray:
+        """The box's lower corner (n,) (read-only)."""
+        return _frozen(self.box.lo_array)
+
+    @cached_property
+    def hi(self) -> np.ndarray:
+        """The box's upper corner (n,) (read-only)."""
+        return _frozen(self.box.hi_array)
 
     @property
     def cell_volume(self) -> float:
@@ -127,7 +144,7 @@ class CellGrid:
     def cell_of(self, X: np.ndarray) -> np.ndarray:
         """Flat index of the cell holding each row of X (points outside go to the nearest)."""
         X = np.asarray(X, dtype=float)
-        k = np.floor((X - self.box.lo_array) / self.h).astype(np.int64)
+        k = np.floor((X - self.lo) / self.h).astype(np.int64)
         k = np.clip(k, 0, np.asarray(self.shape) - 1)
         return np.ravel_multi_index(tuple(k.T), self.shape)
 
@@ -138,7 +155,7 @@ class CellGrid:
         per-call overhead). Returns (R,) or (R, k)."""
         X = np.asarray(X, dtype=float)
         shape = np.asarray(self.shape)
-        t = (X - self.box.lo_array) / self.h - 0.5  # position in centre-index units
+        t = (X - self.lo) / self.h - 0.5  # position in centre-index units
         i0 = np.clip(np.floor(t).astype(np.int64), 0, shape - 2)
         f = t - i0
         strides = np.concatenate([np.cumprod(shape[::-1])[-2::-1], [1]]).astype(np.int64)

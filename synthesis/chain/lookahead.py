@@ -67,6 +67,14 @@ class Lookahead:
 
     def __post_init__(self) -> None:
         self._clearance = blocked_clearance(self.grid, self.blocked)
+        self._summit = summit(self.grid, self.values, self.parking)
+        # least-squares inverse of each zone cell's input matrix F (m, n): (F F^T)^+ F
+        F = self.fields[:, 1:, :]
+        self._pinv = np.zeros_like(F)
+        zone = np.flatnonzero(self.zone)
+        if zone.size:
+            Fz = F[zone]
+            self._pinv[zone] = np.linalg.pinv(Fz @ Fz.transpose(0, 2, 1)) @ Fz
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"lookahead_values": self.values, "lookahead_blocked": self.blocked.astype(np.uint8),
@@ -82,14 +90,38 @@ class Lookahead:
                    arrays["lookahead_zone"].astype(bool), arrays["lookahead_fields"],
                    arrays["lookahead_parking"], float(hold))
 
-    def _landing(self, X: np.ndarray, F0: np.ndarray, F: np.ndarray) -> np.ndarray:
-        """(R, P, m) least-squares controls landing on each parking cell from each row."""
-        pinv = np.linalg.pinv(F @ F.transpose(0, 2, 1)) @ F  # (R, m, n); cheap for m <= 2
-        rhs = (self.parking[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
+    def _landing(self, X: np.ndarray, F0: np.ndarray, cell: np.ndarray,
+                 targets: np.ndarray | None = None) -> np.ndarray:
+        """(R, P, m) least-squares controls landing on each of ``targets`` (P, n; default the
+        parking cells) from each row (in ``cell``)."""
+        targets = self.parking if targets is None else targets
+        pinv = self._pinv[cell]  # (R, m, n)
+        rhs = (targets[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
         return rhs @ pinv.transpose(0, 2, 1)
 
     def controls(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
-        """The lookahead controls (R, m) for the rows of X (all in the zone)."""
+        """The lookahead controls (R, m) for the rows of X (all in the zone).
+
+        Where the parking cell of largest V also holds the supremum of V over the box (the
+        usual case: the best place to rest is the best place), a row that can land on it
+        within u_max along a clear chord has found the argmax without the search."""
+        out = np.empty((X.shape[0], u_max.size))
+        todo = np.arange(X.shape[0])
+        if self._summit is not None:
+            cell = self.grid.cell_of(X)
+            F0, F = self.fields[cell, 0, :], self.fields[cell, 1:, :]
+            u = self._landing(X, F0, cell, self._summit[None, :])[:, 0, :]  # (R, m)
+            D = (F0 + np.einsum("rm,rmn->rn", u, F)) * self.hold
+            lands = np.all(np.abs(X + D - self._summit) <= 1e-9 * self.grid.h, axis=1)
+            ok = lands & np.all(np.abs(u) <= u_max, axis=1) & self._clear(X, D[:, None, :])[:, 0]
+            out[ok] = u[ok]
+            todo = np.flatnonzero(~ok)
+        if todo.size:
+            out[todo] = self._search(X[todo], U_chain[todo], u_max)
+        return out
+
+    def _search(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+        """The argmax over the candidate controls (see the module docstring)."""
         R, n = X.shape
         m = u_max.size
         cell = self.grid.cell_of(X)
@@ -97,12 +129,12 @@ class Lookahead:
         axes = [np.linspace(-u, u, LEVELS) for u in u_max]
         grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
         cand = np.concatenate([np.broadcast_to(grid_u, (R, *grid_u.shape)), U_chain[:, None, :],
-                               saturate(self._landing(X, F0, F), u_max)], axis=1)
+                               saturate(self._landing(X, F0, cell), u_max)], axis=1)
         D = (F0[:, None, :] + cand @ F) * self.hold  # (R, C, n)
         end = X[:, None, :] + D
         clear = self._clear(X, D)
-        V = self.grid.interpolate(self.values, np.clip(end, self.grid.box.lo_array,
-                                                      self.grid.box.hi_array).reshape(-1, n))
+        V = self.grid.interpolate(self.values, np.clip(end, self.grid.lo,
+                                                      self.grid.hi).reshape(-1, n))
         score = np.where(clear, V.reshape(R, -1), -np.inf)
         best = np.argmax(score, axis=1)
         out = cand[np.arange(R), best]
@@ -117,7 +149,7 @@ class Lookahead:
         row whose chords all end fewer cells away (per axis) than its cell's clearance to the
         nearest blocked cell cannot meet one, and only its ends are checked (rows outside the
         box take the full check)."""
-        lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
+        lo, hi = self.grid.lo, self.grid.hi
         ok = _inside(X[:, None, :] + D, lo, hi)
         reach = np.max(np.ceil(np.max(np.abs(D), axis=1) / self.grid.h), axis=1) + 1  # (R,)
         near = np.flatnonzero((reach >= self._clearance[self.grid.cell_of(X)])
@@ -140,6 +172,23 @@ def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     for d in range(1, P.shape[-1]):
         ok &= (P[..., d] >= lo[d]) & (P[..., d] <= hi[d])
     return ok
+
+
+def summit(grid: CellGrid, values: np.ndarray, parking: np.ndarray) -> np.ndarray | None:
+    """The centre of the parking cell of largest V if V's supremum over the box is attained
+    there, else None. The multilinear interpolant (extrapolated in the outer half cells) is
+    multilinear on each piece, so its supremum is its largest value on the nodes: the cell
+    centres and the box's faces between them."""
+    if parking.size == 0:
+        return None
+    ext = [np.concatenate([[lo], c, [hi]]) for lo, c, hi
+           in zip(grid.box.lo_array, grid.axes(), grid.box.hi_array, strict=True)]
+    nodes = np.stack(np.meshgrid(*ext, indexing="ij"), axis=-1).reshape(-1, grid.n_dims)
+    sup = max(float(np.max(grid.interpolate(values, part)))
+              for part in np.array_split(nodes, max(1, nodes.shape[0] // 65536)))
+    at = grid.interpolate(values, parking)
+    k = int(np.argmax(at))
+    return parking[k].copy() if at[k] >= sup else None
 
 
 def blocked_clearance(grid: CellGrid, blocked: np.ndarray) -> np.ndarray:
