@@ -18,9 +18,10 @@ SAMPLINGS = ("end_of_hold", "start_of_hold", "unknown")
 
 
 def compressors() -> list:
-    from zarr.codecs import BloscCodec, BloscShuffle
+    """Blosc/zstd, then a CRC-32C checksum of every chunk (a corrupt chunk fails to read)."""
+    from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
-    return [BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.bitshuffle)]
+    return [BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.bitshuffle), Crc32cCodec()]
 
 
 def is_zarr_store(path: Path) -> bool:

@@ -1,14 +1,15 @@
 """Writing trajectory datasets: :class:`DatasetWriter` appends episodes, crash-safely.
 
-The writer appends data rows BEFORE the episode ends that commit them, and zarr's local store
-writes every file atomically, so a store killed mid-write opens and holds every episode whose
-end was recorded (``docs/datasets.md``).
+The store is written under a staging name beside its destination (``.NAME.writing-*``) and
+renamed into place by :meth:`DatasetWriter.close`, so a failed write leaves the old store (or
+nothing) at the destination. Inside the staging store the writer appends data rows BEFORE the
+episode ends that commit them, and zarr's local store writes every file atomically, so a store
+killed mid-write opens and holds every episode whose end was recorded (``docs/datasets.md``).
 """
 
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ from densnav_data.dataset_layout import (
     compressors,
     is_zarr_store,
 )
+from densnav_data.atomic import check_replaceable, commit_dir, discard_dir, staging_dir
 from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
 
@@ -29,22 +31,13 @@ __all__ = ["DatasetWriter", "prepare_output"]
 
 
 def prepare_output(path: str | Path, overwrite: bool) -> Path:
-    """Check that ``path`` may receive a new dataset; remove an old store when ``overwrite``.
+    """Check that ``path`` may receive a new dataset (nothing is removed here).
 
     Refuses an existing path unless ``overwrite``; even then only a zarr store or an empty
-    directory is removed (never an arbitrary file or folder).
+    directory may be replaced (never an arbitrary file or folder). The old store is replaced
+    only when the new one is complete (:meth:`DatasetWriter.close`).
     """
-    p = Path(path)
-    if p.exists():
-        empty_dir = p.is_dir() and not any(p.iterdir())
-        is_store = p.is_dir() and is_zarr_store(p)
-        if not overwrite and not empty_dir:
-            what = "a dataset" if is_store else "something"
-            raise DensnavError(f"{p}: already holds {what}; pass --overwrite to replace it")
-        if not (is_store or empty_dir):
-            raise DensnavError(f"{p}: exists and is not a zarr store; refusing to overwrite it")
-        shutil.rmtree(p)
-    return p
+    return check_replaceable(path, overwrite, is_zarr_store, "a dataset")
 
 
 class DatasetWriter:
@@ -102,6 +95,7 @@ class DatasetWriter:
         if box is not None:
             box.check_dim(self.n, "dataset domain")
         self.path = prepare_output(path, overwrite)
+        self.staging = staging_dir(self.path)
         self.has_xdot = has_xdot
         self.chunk_rows = int(chunk_rows)
         sampling = (attrs or {}).get("sampling", "unknown")
@@ -119,7 +113,7 @@ class DatasetWriter:
             "sampling": sampling,
             "status": "writing",
         } | {k: v for k, v in (attrs or {}).items() if k != "sampling"}
-        self._root = zarr.open_group(str(self.path), mode="w-", zarr_format=3)
+        self._root = zarr.open_group(str(self.staging), mode="w", zarr_format=3)
         self._root.attrs.update(root_attrs)
         data = self._root.require_group("data")
         meta = self._root.require_group("meta")
@@ -137,9 +131,11 @@ class DatasetWriter:
                 dtype="float64",
                 compressors=compressors(),
                 fill_value=0.0,
+                config={"write_empty_chunks": True},
             )
         self._ends = meta.create_array(
-            "episode_ends", shape=(0,), chunks=(65536,), dtype="int64", fill_value=0
+            "episode_ends", shape=(0,), chunks=(65536,), dtype="int64", fill_value=0,
+            compressors=compressors(), config={"write_empty_chunks": True},
         )
         self._buffer: list[dict[str, np.ndarray]] = []
         self._buffer_rows = 0
@@ -194,6 +190,11 @@ class DatasetWriter:
         if self._buffer_rows >= self.chunk_rows:
             self.flush()
 
+    @property
+    def n_appended(self) -> int:
+        """Episodes appended so far (written or still buffered)."""
+        return self.n_episodes + len(self._buffer)
+
     def flush(self) -> None:
         """Write buffered episodes: data rows first, then their episode ends."""
         if not self._buffer:
@@ -219,7 +220,8 @@ class DatasetWriter:
         self._root.attrs.update(attrs)
 
     def close(self, status: str = "complete", **attrs: Any) -> None:
-        """Flush and mark the store ``status`` (``"complete"`` or ``"interrupted"``)."""
+        """Flush, mark the store ``status`` (``"complete"`` or ``"interrupted"``) and rename it
+        into place (replacing an old store at :attr:`path`)."""
         if self.closed:
             return
         self.flush()
@@ -227,9 +229,18 @@ class DatasetWriter:
             attrs | {"status": status, "n_episodes": self.n_episodes, "n_samples": self.n_rows}
         )
         self.closed = True
+        commit_dir(self.staging, self.path)
+
+    def abort(self) -> None:
+        """Drop the staging store: :attr:`path` keeps what it held before (or stays absent)."""
+        self.closed = True
+        discard_dir(self.staging)
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.close("complete" if exc_type is None else "interrupted")
+        if exc_type is None:
+            self.close("complete")
+        else:
+            self.abort()

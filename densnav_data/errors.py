@@ -32,3 +32,16 @@ def check_finite(name: str, array, where: str = "") -> None:
     row = int(np.flatnonzero(bad)[0])
     prefix = f"{where}: " if where else ""
     raise DensnavError(f"{prefix}{name} holds NaN or Inf (first at row {row})")
+
+
+def check_int(name: str, value, minimum: int = 0, maximum: int | None = None) -> int:
+    """``value`` as an int, or a :class:`DensnavError` naming ``name`` unless it is an integer
+    (not a bool) in ``[minimum, maximum]``."""
+    import numbers
+
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if ok and value >= minimum and (maximum is None or value <= maximum):
+        return int(value)
+    bound = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
+    kind = "a non-negative integer" if minimum == 0 and maximum is None else f"an integer {bound}"
+    raise DensnavError(f"{name} must be {kind}, got {value!r}")

@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from densnav_data.dataset import CHUNK_ROWS, DatasetWriter
-from densnav_data.errors import DensnavError
+from densnav_data.errors import DensnavError, check_int
 from densnav_data.geometry import Box
 from densnav_data.provenance import provenance
 from sim.excitation import Excitation, InitialStates, episode_rngs
@@ -241,6 +241,7 @@ def collect(
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         robot = load_robot(robot)
+    check_int("seed", seed)
     for name, val in (("episodes", n_episodes), ("steps", n_steps), ("batch", batch)):
         if not isinstance(val, int | np.integer) or isinstance(val, bool) or val < 1:
             raise DensnavError(f"{name} must be an integer >= 1, got {val!r}")
@@ -343,11 +344,18 @@ def collect(
                 if stop.requested and done < n_episodes:
                     interrupted = True
                     break
-    except BaseException:
-        writer.close("interrupted", episodes_attempted=done, n_truncated=n_trunc, n_dropped=n_drop)
+    except BaseException:  # an error, or a second Ctrl-C: the old store (or none) stays
+        writer.abort()
         bar.close()
         raise
     bar.close()
+    if writer.n_appended == 0:
+        writer.abort()
+        raise DensnavError(
+            f"{out}: all {done} episodes left the domain box lo={list(box.lo)} "
+            f"hi={list(box.hi)} at their first step and were dropped "
+            "(give --box-lo/--box-hi or --initial inside it)"
+        )
     writer.close(
         "interrupted" if interrupted else "complete",
         episodes_attempted=done,

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.signal import lfilter
 
-from densnav_data.errors import DensnavError
+from densnav_data.errors import DensnavError, check_int
 from densnav_data.geometry import Box
 
 EXCITATIONS = ("uniform", "ou", "zero")
@@ -24,8 +24,7 @@ def episode_rngs(seed: int, n_episodes: int, start: int = 0) -> list[np.random.G
     Episode ``k`` uses ``SeedSequence(seed, spawn_key=(k,))``, the ``k``-th child of
     ``SeedSequence(seed).spawn(...)``: the same stream whatever the batch or thread count.
     """
-    if not isinstance(seed, int | np.integer) or seed < 0:
-        raise DensnavError(f"seed must be a non-negative integer, got {seed!r}")
+    check_int("seed", seed)
     return [
         np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(k,)))
         for k in range(start, start + n_episodes)

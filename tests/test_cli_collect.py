@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from densnav.cli import main
+from densnav_data.atomic import staging_dirs
 from densnav_data.dataset import TrajectoryDataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -198,7 +199,8 @@ def test_cli_ctrl_c_exit_status(tmp_path):
     )
     try:
         deadline = time.monotonic() + 60
-        while not (out / "meta" / "episode_ends" / "zarr.json").exists():
+        while not any((d / "meta" / "episode_ends" / "zarr.json").exists()
+                      for d in staging_dirs(out)):
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)
         time.sleep(0.5)

@@ -16,6 +16,7 @@ import pytest
 
 from densnav.cli import main
 from densnav.commands.collect import initial_states
+from densnav_data.atomic import staging_dirs
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
@@ -246,8 +247,14 @@ collect(sys.argv[1], n_episodes=100000, n_steps=50, seed=7, batch=8, threads=1,
 """
 
 
+def _staging(path: Path) -> Path:
+    """The store being written: the staging folder beside ``path`` (``path`` once renamed)."""
+    found = staging_dirs(path)
+    return found[0] if found else path
+
+
 def _committed(path: Path) -> int:
-    meta = path / "meta" / "episode_ends" / "zarr.json"
+    meta = _staging(path) / "meta" / "episode_ends" / "zarr.json"
     try:
         return int(json.loads(meta.read_text())["shape"][0])
     except (OSError, ValueError, KeyError):
@@ -308,7 +315,8 @@ def test_sigkill_leaves_finished_episodes(tmp_path):
     path = tmp_path / "killed.zarr"
     proc = _interrupted(path, 20, signal.SIGKILL, pause=0.3)
     assert proc.returncode == -signal.SIGKILL
-    ds = TrajectoryDataset.open(path)
+    assert not path.exists()  # the old state (none); the killed writer's staging store stays
+    ds = TrajectoryDataset.open(_staging(path))
     assert ds.status == "writing" and ds.n_episodes >= 20
     _check_prefix(ds, tmp_path)
 
@@ -318,6 +326,7 @@ def test_ctrl_c_stops_after_the_batch(tmp_path):
     path = tmp_path / "interrupted.zarr"
     proc = _interrupted(path, 10, signal.SIGINT)
     assert proc.returncode == 0, proc.stderr.read().decode()
+    assert staging_dirs(path) == []
     ds = TrajectoryDataset.open(path)
     assert ds.status == "interrupted"
     assert ds.attrs["episodes_attempted"] % 8 == 0 and ds.attrs["episodes_attempted"] < 100000

@@ -109,7 +109,7 @@ def test_writer_refuses_existing_unless_overwrite(store, tmp_path):
     other = tmp_path / "folder"
     other.mkdir()
     (other / "precious.txt").write_text("keep me")
-    with pytest.raises(DensnavError, match="not a zarr store; refusing"):
+    with pytest.raises(DensnavError, match="is not a dataset; refusing"):
         _write(other, eps, overwrite=True)
     assert (other / "precious.txt").exists()
 

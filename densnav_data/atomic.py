@@ -1,0 +1,128 @@
+"""Outputs that appear whole or not at all: a folder is built under a temporary name beside its
+destination and renamed into place when it is complete.
+
+Used by the dataset writer (zarr stores), ``densnav evaluate`` and ``densnav demo`` (run
+folders). An existing destination is refused unless ``overwrite``, and even then only when it is
+"ours" (a dataset, a run folder: the caller says how to tell) or an empty folder; the old
+destination stays untouched until the new one is complete, so a failed or interrupted run
+leaves it as it was (``docs/datasets.md``, "Crash safety"; ``docs/evaluation.md``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from densnav_data.errors import DensnavError
+
+__all__ = ["atomic_dir", "check_replaceable", "commit_dir", "discard_dir", "staging_dir",
+           "staging_dirs"]
+
+
+def check_replaceable(path: str | os.PathLike, overwrite: bool,
+                      is_ours: Callable[[Path], bool], what: str) -> Path:
+    """Refuse ``path`` unless it is absent, an empty folder, or (with ``overwrite``) ``what``.
+
+    Parameters
+    ----------
+    path
+        The destination.
+    overwrite
+        Whether an existing ``what`` may be replaced.
+    is_ours
+        Whether an existing folder is a ``what`` (a dataset, a run folder).
+    what
+        Name of the kind of output, for the messages (``"a dataset"``, ``"a run folder"``).
+    """
+    p = Path(path)
+    if not p.exists() and not p.is_symlink():
+        return p
+    if p.is_dir() and not p.is_symlink() and not any(p.iterdir()):
+        return p
+    ours = p.is_dir() and not p.is_symlink() and is_ours(p)
+    if not overwrite:
+        held = what if ours else "something else"
+        raise DensnavError(f"{p}: already holds {held}; pass --overwrite to replace it")
+    if not ours:
+        raise DensnavError(f"{p}: exists and is not {what}; refusing to overwrite it")
+    return p
+
+
+def staging_dir(final: str | os.PathLike, tag: str = "writing") -> Path:
+    """A new empty folder ``.NAME.TAG-XXXXXXXX`` beside ``final`` (its parent is created).
+
+    Creating it first also proves early that the destination's folder is writable.
+    """
+    final = Path(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-", dir=final.parent))
+    except OSError as exc:
+        raise DensnavError(f"{final}: cannot write here ({exc.strerror or exc})") from exc
+
+
+def staging_dirs(final: str | os.PathLike, tag: str = "writing") -> list[Path]:
+    """The staging folders of ``final`` left beside it (by a killed writer), oldest name first."""
+    final = Path(final)
+    return sorted(final.parent.glob(f".{final.name}.{tag}-*"))
+
+
+def commit_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Rename the finished folder ``tmp`` to ``final``, replacing an old ``final``.
+
+    The old folder is first renamed aside, then removed once the new one is in place: a crash
+    between the two renames leaves the old one as ``.NAME.old-*`` beside ``final``.
+    """
+    tmp, final = Path(tmp), Path(final)
+    aside = None
+    if final.exists():
+        aside = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+        os.rename(final, aside / final.name)
+    try:
+        os.rename(tmp, final)
+    except BaseException:
+        if aside is not None:
+            os.rename(aside / final.name, final)
+            shutil.rmtree(aside, ignore_errors=True)
+        raise
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+    tmp_parent_fsync(final)
+    return final
+
+
+def tmp_parent_fsync(path: Path) -> None:
+    """Flush the rename of ``path`` to disk (the folder holding it), where the OS allows."""
+    with contextlib.suppress(OSError):
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def discard_dir(tmp: str | os.PathLike) -> None:
+    """Remove an unfinished staging folder (nothing if it is gone)."""
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_dir(final: str | os.PathLike, *, overwrite: bool, is_ours: Callable[[Path], bool],
+               what: str) -> Iterator[Path]:
+    """Build a folder in a staging folder and rename it to ``final`` when the block succeeds.
+
+    On any exception (Ctrl-C included) the staging folder is removed and ``final`` is left as
+    it was; the exception propagates.
+    """
+    final = check_replaceable(final, overwrite, is_ours, what)
+    tmp = staging_dir(final)
+    try:
+        yield tmp
+        commit_dir(tmp, final)
+    except BaseException:
+        discard_dir(tmp)
+        raise
