@@ -22,7 +22,8 @@ from densnav.figures import closed_loop_figure
 from densnav.metrics import compute_metrics, format_metrics_table, write_metrics
 from densnav.recording import write_recording
 from densnav_data.artifact import read_artifact
-from densnav_data.errors import DensnavError
+from densnav_data.errors import DensnavError, check_int
+from densnav_data.limits import MAX_ROLLOUTS, check_memory
 from densnav_data.provenance import provenance
 from sim.batched import simulate_closed_loop
 from sim.robots import load_robot
@@ -201,6 +202,36 @@ def _reference_values(problem: NavigationProblem, X0: np.ndarray, n_ref: int
     return vals, np.arange(vals.shape[0])
 
 
+def _positive(name: str, value: Any) -> float:
+    """``value`` as a finite float > 0, or a :class:`DensnavError` naming ``name``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (math.isfinite(v) and v > 0):
+        raise DensnavError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
+
+
+def rollout_count(requested: int | None, problem: NavigationProblem) -> int:
+    """``--rollouts``: the requested count, else the problem's ``[evaluation] n_rollouts``,
+    else 500 (0 is refused, not taken as "the default")."""
+    if requested is None:
+        requested = (getattr(problem, "evaluation", {}) or {}).get("n_rollouts", 500)
+    return check_int("rollouts", requested, minimum=2, maximum=MAX_ROLLOUTS)
+
+
+def check_rollouts(n_rollouts: int, horizon: float, control_dt: float, n: int, m: int) -> None:
+    """Refuse ``n_rollouts`` below 2 (no standard error) or above the limits of
+    :mod:`densnav_data.limits` (count, and memory of the trajectories and their metrics)."""
+    check_int("n_rollouts", n_rollouts, minimum=2, maximum=MAX_ROLLOUTS)
+    steps = max(1, round(horizon / control_dt)) + 1
+    # states and inputs of every rollout, and about two copies of them in the metrics
+    check_memory(f"evaluation of {n_rollouts:,} rollouts x {steps:,} steps",
+                 3.0 * 8 * n_rollouts * steps * (n + m),
+                 "use fewer --rollouts, a shorter --horizon or a longer --control-dt")
+
+
 def evaluate(
     problem,
     policy,
@@ -262,10 +293,14 @@ def evaluate(
     EvaluationResult
     """
     ev = getattr(problem, "evaluation", {}) or {}
-    horizon = float(horizon if horizon is not None else ev.get("horizon", 500.0))
-    control_dt = float(control_dt if control_dt is not None else ev.get("control_dt", 0.1))
-    if int(n_rollouts) < 2:
-        raise DensnavError(f"n_rollouts must be >= 2 for a standard error, got {n_rollouts}")
+    horizon = _positive("horizon", horizon if horizon is not None else ev.get("horizon", 500.0))
+    control_dt = _positive("control_dt",
+                           control_dt if control_dt is not None else ev.get("control_dt", 0.1))
+    check_int("seed", seed)
+    check_int("reference_rollouts", reference_rollouts)
+    check_int("reference_transcribed", reference_transcribed)
+    if X0 is None:
+        check_rollouts(n_rollouts, horizon, control_dt, problem.box.n, len(problem.u_max))
     if robot is None or isinstance(robot, (str, Path)):
         robot = load_robot(str(robot) if robot is not None else problem.robot)
     if robot.n_state != problem.box.n:

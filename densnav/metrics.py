@@ -97,6 +97,16 @@ def write_metrics(path: Path, metrics: dict[str, Any], prov: dict[str, Any] | No
     return path
 
 
+def is_run_folder(path: Path) -> bool:
+    """Whether the folder ``path`` is a densnav run folder: its ``metrics.json`` has the
+    ``densnav.metrics`` schema (a foreign folder holding some metrics.json is not one)."""
+    try:
+        doc = json.loads((Path(path) / "metrics.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("schema") == "densnav.metrics"
+
+
 def read_metrics(path: str | Path) -> dict[str, Any]:
     """The ``metrics`` mapping of a ``metrics.json`` file (or of a run folder)."""
     path = Path(path)

@@ -24,8 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from densnav.evaluation import evaluate
+from densnav.evaluation import evaluate, rollout_count
+from densnav.metrics import is_run_folder
 from densnav.paths import default_dataset_path, default_problem_path
+from densnav_data.atomic import atomic_dir
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
@@ -85,18 +87,20 @@ def _dataset(run_dir: Path, prob: NavigationProblem, dataset: str | Path | None,
     return ds_path
 
 
-def _fit(run_dir: Path, ds: TrajectoryDataset, ds_path: Path, fit_dictionary: str,
+def _fit(run_dir: Path, final: Path, ds: TrajectoryDataset, ds_path: Path, fit_dictionary: str,
          fit_drift: bool, progress: bool, log: Callable[[str], None]
          ) -> tuple[Any, dict[str, Any]]:
-    """Generator EDMD on the dataset, ``model.npz`` written; the "fields" operators and the
-    data summary recorded with the model."""
+    """Generator EDMD on the dataset, ``model.npz`` written into ``run_dir`` (the staging
+    folder of the run folder ``final``, whose path the operators record); the "fields"
+    operators and the data summary recorded with the model."""
     log(f"[2/4] generator EDMD ({fit_dictionary}, drift {'fitted' if fit_drift else 'known = 0'})"
         f" on {ds.n_samples} samples / {ds.n_episodes} episodes")
     est = GeneratorEDMD(fit_dictionary, fit_drift=fit_drift,
                         derivatives="xdot" if ds.has_xdot else "finite_difference",
                         progress=progress).fit_dataset(ds)
     data_summary = {
-        "path": str(ds_path), "n_samples": int(ds.n_samples), "n_episodes": int(ds.n_episodes),
+        "path": str(_final_path(ds_path, run_dir, final)), "n_samples": int(ds.n_samples),
+        "n_episodes": int(ds.n_episodes),
         "dt": float(ds.dt), "robot": ds.robot_name,
         "model_hash": (ds.attrs.get("robot") or {}).get("model_hash"),
         "seed": ds.attrs.get("seed"), "schema": ds.attrs.get("schema"),
@@ -106,7 +110,16 @@ def _fit(run_dir: Path, ds: TrajectoryDataset, ds_path: Path, fit_dictionary: st
         settings={"dictionary": fit_dictionary, "fit_drift": fit_drift},
     )
     model.save(run_dir / "model.npz")
+    model.path = str(final / "model.npz")  # where it will be once the run folder is complete
     return model.operators("fields"), data_summary
+
+
+def _final_path(path: Path, run_dir: Path, final: Path) -> Path:
+    """``path`` as it will be once the staging folder ``run_dir`` is renamed to ``final``."""
+    try:
+        return final / Path(path).relative_to(run_dir)
+    except ValueError:
+        return Path(path)
 
 
 def _synthesize(prob: NavigationProblem, operators: Any, dictionary: str | None,
@@ -154,13 +167,16 @@ def run_pipeline(
     reference_rollouts: int = 200,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    overwrite: bool = False,
 ) -> PipelineResult:
     """Run dataset -> fit -> synthesise -> evaluate and write the run folder ``out``.
 
     Parameters
     ----------
     out
-        Run folder (created; files in it are replaced).
+        Run folder, written atomically: built under a staging name beside it and renamed into
+        place when complete (a failure or Ctrl-C leaves ``out`` as it was). An existing
+        ``out`` is refused unless it is empty, or a run folder and ``overwrite``.
     problem
         Problem TOML (default the shipped ``example2-wide``).
     dataset
@@ -189,13 +205,37 @@ def run_pipeline(
         Progress bars.
     log
         Where stage messages go.
+    overwrite
+        Replace an existing run folder ``out``.
     """
-    run_dir = Path(out)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
-    paths: dict[str, Path] = {}
     problem_path = Path(problem) if problem is not None else default_problem_path()
     prob = NavigationProblem.from_toml(problem_path)
+    n_rollouts = rollout_count(n_rollouts, prob)  # checked before anything runs
+    final = Path(out)
+    with atomic_dir(final, overwrite=overwrite, is_ours=is_run_folder, what="a run folder"
+                    ) as run_dir:
+        res = _stages(run_dir, final, prob, problem_path, dataset=dataset, collect=collect,
+                      collect_episodes=collect_episodes, collect_steps=collect_steps,
+                      fit_dictionary=fit_dictionary, fit_drift=fit_drift,
+                      dictionary=dictionary, solver=solver, method=method,
+                      n_rollouts=n_rollouts, horizon=horizon, control_dt=control_dt, seed=seed,
+                      reference_rollouts=reference_rollouts, progress=progress, log=log)
+    res.paths = {k: _final_path(v, run_dir, final) for k, v in res.paths.items()}
+    res.run_dir = final
+    return res
+
+
+def _stages(run_dir: Path, final: Path, prob: NavigationProblem, problem_path: Path, *,
+            dataset: str | Path | None, collect: bool, collect_episodes: int, collect_steps: int,
+            fit_dictionary: str, fit_drift: bool, dictionary: str | None, solver: str | None,
+            method: str, n_rollouts: int | None, horizon: float | None,
+            control_dt: float | None, seed: int, reference_rollouts: int, progress: bool,
+            log: Callable[[str], None]) -> PipelineResult:
+    """The four stages of :func:`run_pipeline`, writing into the staging folder ``run_dir``."""
+    if method not in PIPELINE_METHODS:
+        raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
+    timings: dict[str, float] = {}
+    paths: dict[str, Path] = {}
     shutil.copyfile(problem_path, run_dir / "problem.toml")
     paths["problem"] = run_dir / "problem.toml"
 
@@ -209,8 +249,8 @@ def run_pipeline(
 
     # 2. fit
     t0 = time.perf_counter()
-    operators, data_summary = _fit(run_dir, ds, ds_path, fit_dictionary, fit_drift, progress,
-                                   log)
+    operators, data_summary = _fit(run_dir, final, ds, ds_path, fit_dictionary, fit_drift,
+                                   progress, log)
     paths["model"] = run_dir / "model.npz"
     timings["fit"] = time.perf_counter() - t0
 
@@ -226,8 +266,7 @@ def run_pipeline(
 
     # 4. evaluate
     t0 = time.perf_counter()
-    ev = prob.evaluation
-    n_rollouts = int(n_rollouts or ev.get("n_rollouts", 500))
+    n_rollouts = rollout_count(n_rollouts, prob)
     log(f"[4/4] MuJoCo closed loop: {n_rollouts} rollouts")
     result = evaluate(
         prob, controller, n_rollouts=n_rollouts, horizon=horizon, control_dt=control_dt,
@@ -235,13 +274,15 @@ def run_pipeline(
     )
     timings["evaluate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    result.provenance["settings"].update({"dataset": str(ds_path), "fit_dictionary": fit_dictionary,
+    ds_record = _final_path(ds_path, run_dir, final)
+    result.provenance["settings"].update({"dataset": str(ds_record),
+                                          "fit_dictionary": fit_dictionary,
                                           "synthesis_dictionary": syn_dict, "solver": syn_solver})
     saved = result.save(run_dir, extra_properties={"dataset": data_summary})
     paths.update(saved)
     timings["write"] = time.perf_counter() - t0
     settings = {
-        "problem": str(problem_path), "dataset": str(ds_path), "collect": collect,
+        "problem": str(problem_path), "dataset": str(ds_record), "collect": collect,
         "fit_dictionary": fit_dictionary, "fit_drift": fit_drift, "dictionary": syn_dict,
         "solver": syn_solver, "method": method, "n_rollouts": n_rollouts, "seed": seed,
     }

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from densnav_data.atomic import check_replaceable, commit_dir, discard_dir, staging_dir
 from densnav_data.dataset_layout import (
     CHUNK_ROWS,
     SAMPLINGS,
@@ -23,7 +24,6 @@ from densnav_data.dataset_layout import (
     compressors,
     is_zarr_store,
 )
-from densnav_data.atomic import check_replaceable, commit_dir, discard_dir, staging_dir
 from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
 

@@ -29,6 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="run folder (default: a fresh folder under runs/)")
     p.add_argument("--problem", default=None,
                    help="problem TOML (default synthesis/problems/example2-wide.toml)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing run folder at --out (kept intact if the run fails)")
     p.add_argument("--dataset", default=None,
                    help="trajectory dataset (default datasets/velocity-robot.zarr)")
     p.add_argument("--collect", action="store_true",
@@ -50,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         out, problem=args.problem, dataset=args.dataset, collect=args.collect,
         method=args.method, n_rollouts=args.rollouts, horizon=args.horizon,
         control_dt=args.control_dt, seed=args.seed, progress=not args.quiet, log=log,
+        overwrite=args.overwrite,
     )
     print(res.evaluation.table())
     total = sum(res.timings.values())

@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from densnav.commands.options import add_closed_loop_options, command_parser
-from densnav.evaluation import REFERENCE_TRANSCRIBED, check_controller_matches, evaluate
+from densnav.evaluation import (
+    REFERENCE_TRANSCRIBED,
+    check_controller_matches,
+    evaluate,
+    rollout_count,
+)
+from densnav.metrics import is_run_folder
+from densnav_data.atomic import atomic_dir, check_replaceable
 from densnav_data.errors import DensnavError
 from synthesis.baselines import make_baseline
 from synthesis.policies import load_policy
@@ -40,7 +47,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--controller", required=True,
                    help="controller / stabilised-policy artifact (.npz) or baseline:NAME")
-    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--out", required=True,
+                   help="run folder to write (complete or absent: built under a temporary "
+                        "name, then renamed)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing run folder at --out (kept intact if this run fails)")
     add_closed_loop_options(p)
     p.add_argument("--robot", default=None,
                    help="robot name or MJCF path (default: the problem's robot)")
@@ -72,20 +83,18 @@ def policy_from_spec(spec: str, problem: NavigationProblem) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    check_replaceable(out, args.overwrite, is_run_folder, "a run folder")
     problem = NavigationProblem.from_toml(args.problem)
     policy = policy_from_spec(args.controller, problem)
     check_controller_matches(problem, policy, where=f"--controller {args.controller}")
-    n = args.rollouts or int(problem.evaluation.get("n_rollouts", 500))
-    result = evaluate(
-        problem, policy, robot=args.robot, n_rollouts=n, horizon=args.horizon,
-        control_dt=args.control_dt, seed=args.seed, substeps=args.substeps,
-        convergence_radius=args.radius, reference_rollouts=args.reference_rollouts,
-        reference_transcribed=args.reference_transcribed,
-        progress=not (args.quiet or args.json),
-    )
-    result.provenance["settings"].update({"problem_file": str(args.problem),
-                                          "controller": str(args.controller)})
-    paths = result.save(args.out, recording=not args.no_recording, figure=not args.no_figure)
+    n = rollout_count(args.rollouts, problem)
+    with atomic_dir(out, overwrite=args.overwrite, is_ours=is_run_folder,
+                    what="a run folder") as staging:
+        result = _evaluate(args, problem, policy, n)
+        saved = result.save(staging, recording=not args.no_recording,
+                            figure=not args.no_figure)
+    paths = {key: out / path.name for key, path in saved.items()}
     if args.json:
         print(json.dumps(result.metrics, default=str))
         return 0
@@ -97,3 +106,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nopen the recording:  densnav replay {args.out}   (--web for the browser, "
               "--print for a summary)")
     return 0
+
+
+def _evaluate(args: argparse.Namespace, problem: NavigationProblem, policy: Any, n: int) -> Any:
+    """The closed-loop evaluation ``args`` ask for, its settings recorded in its provenance."""
+    result = evaluate(
+        problem, policy, robot=args.robot, n_rollouts=n, horizon=args.horizon,
+        control_dt=args.control_dt, seed=args.seed, substeps=args.substeps,
+        convergence_radius=args.radius, reference_rollouts=args.reference_rollouts,
+        reference_transcribed=args.reference_transcribed,
+        progress=not (args.quiet or args.json),
+    )
+    result.provenance["settings"].update({"problem_file": str(args.problem),
+                                          "controller": str(args.controller)})
+    return result
