@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from densnav_data.atomic import usual_mode
 from densnav_data.errors import DensnavError
 
 _HEADER_KEY = "__header__"
@@ -93,6 +94,7 @@ def write_artifact(
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **payload)
+        os.chmod(tmp, usual_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

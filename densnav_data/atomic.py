@@ -20,7 +20,7 @@ from pathlib import Path
 from densnav_data.errors import DensnavError
 
 __all__ = ["atomic_dir", "check_replaceable", "commit_dir", "discard_dir", "staging_dir",
-           "staging_dirs"]
+           "staging_dirs", "usual_mode"]
 
 
 def check_replaceable(path: str | os.PathLike, overwrite: bool,
@@ -60,9 +60,19 @@ def staging_dir(final: str | os.PathLike, tag: str = "writing") -> Path:
     final = Path(final)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-", dir=final.parent))
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-", dir=final.parent))
+        os.chmod(tmp, usual_mode(directory=True))
+        return tmp
     except OSError as exc:
         raise DensnavError(f"{final}: cannot write here ({exc.strerror or exc})") from exc
+
+
+def usual_mode(directory: bool = False) -> int:
+    """The permissions a plain ``open``/``mkdir`` would give under the process's umask
+    (temporary files and folders are created 0600/0700; outputs should not be)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
 
 
 def staging_dirs(final: str | os.PathLike, tag: str = "writing") -> list[Path]:

@@ -44,6 +44,7 @@ from densnav_data.dataset_layout import (
 from densnav_data.dataset_writer import DatasetWriter, prepare_output
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from densnav_data.store_check import check_chunks, read_block
 
 # the writer's names are importable from here too (the dataset module is the format's front)
 __all__ = ["CHUNK_ROWS", "DATA_ARRAYS", "SAMPLINGS", "SCHEMA", "SCHEMA_VERSION", "Chunk",
@@ -122,7 +123,8 @@ def _read_ends(p: Path, group: Any, attrs: dict[str, Any], arrays: dict[str, Any
             f"{p}: meta/episode_ends must be a 1-D integer array, got shape {ends_arr.shape} "
             f"dtype {ends_arr.dtype}"
         )
-    ends = np.asarray(ends_arr[:], dtype=np.int64)
+    check_chunks(p, group, ["meta/episode_ends"], 0)
+    ends = np.asarray(read_block(p, ends_arr, "meta/episode_ends"), dtype=np.int64)
     if attrs.get("status") != "complete":
         ends = committed_ends(ends)
     if ends.size:
@@ -189,7 +191,7 @@ class TrajectoryDataset:
         DensnavError
             Missing or non-zarr path, another schema or version, missing arrays, bad shapes,
             episode_ends not increasing or past the data length, mismatched lengths,
-            NaN/Inf values, dt <= 0.
+            NaN/Inf values, dt <= 0, a missing chunk file, a chunk that does not decode.
         """
         p = Path(path)
         group = _open_group(p)
@@ -197,6 +199,7 @@ class TrajectoryDataset:
         _check_attrs(p, attrs)
         arrays = _check_arrays(p, group, attrs)
         ends = _read_ends(p, group, attrs, arrays)
+        check_chunks(p, group, [f"data/{k}" for k in arrays], int(ends[-1]) if ends.size else 0)
         ds = cls(p, group, attrs, ends)
         if check_values:
             ds._check_values()
@@ -282,7 +285,8 @@ class TrajectoryDataset:
         if key not in self._cache:
             name = f"data/{key}"
             self._cache[key] = (
-                np.asarray(self._group[name][: self.n_samples]) if name in self._group else None
+                read_block(self.path, self._group[name], name, 0, self.n_samples)
+                if name in self._group else None
             )
         return self._cache[key]
 
@@ -311,7 +315,8 @@ class TrajectoryDataset:
         out = {}
         for key in DATA_ARRAYS:
             name = f"data/{key}"
-            out[key] = np.asarray(self._group[name][start:stop]) if name in self._group else None
+            out[key] = (read_block(self.path, self._group[name], name, start, stop)
+                        if name in self._group else None)
         return out
 
     def episode(self, k: int) -> dict[str, np.ndarray | None]:

@@ -188,42 +188,37 @@ def import_csv(
         raise DensnavError(
             f"{p}: {len(xdot_columns)} xdot columns for {len(state_columns)} state columns"
         )
-    with p.open(newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DensnavError(f"{p}: empty CSV file (no header row)") from None
-        wanted = list(state_columns) + list(control_columns) + list(xdot_columns or [])
-        wanted += [c for c in (time_column,) if c]
-        for col in wanted + ([episode_column] if episode_column else []):
-            if col not in header:
-                raise DensnavError(f"{p}: missing column '{col}' (columns: {', '.join(header)})")
-        index = {c: header.index(c) for c in wanted}
-        values: list[list[float]] = []
-        ids: list[str] = []
-        line_nums: list[int] = []
-        for row in reader:
-            line = reader.line_num
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) < len(header):
-                raise DensnavError(
-                    f"{p}: line {line} has {len(row)} cells, the header has {len(header)}"
-                )
-            rec = []
-            for col in wanted:
-                cell = row[index[col]].strip()
-                try:
-                    rec.append(float(cell))
-                except ValueError:
-                    raise DensnavError(
-                        f"{p}: line {line}, column '{col}': {cell!r} is not a number"
-                    ) from None
-            values.append(rec)
-            line_nums.append(line)
-            if episode_column:
-                ids.append(row[header.index(episode_column)].strip())
+    _check_column_roles(p, state_columns, control_columns, xdot_columns, time_column,
+                        episode_column)
+    reader = csv.reader(_csv_text(p).splitlines())
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise DensnavError(f"{p}: empty CSV file (no header row)") from None
+    wanted = list(state_columns) + list(control_columns) + list(xdot_columns or [])
+    wanted += [c for c in (time_column,) if c]
+    for col in wanted + ([episode_column] if episode_column else []):
+        if col not in header:
+            raise DensnavError(f"{p}: missing column '{col}' (columns: {', '.join(header)})")
+        if header.count(col) > 1:
+            raise DensnavError(f"{p}: column '{col}' appears {header.count(col)} times in the "
+                               "header")
+    index = {c: header.index(c) for c in wanted}
+    values: list[list[float]] = []
+    ids: list[str] = []
+    line_nums: list[int] = []
+    for row in reader:
+        line = reader.line_num
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise DensnavError(
+                f"{p}: line {line} (a row) has {len(row)} cells, the header has {len(header)}"
+            )
+        values.append(_numbers(p, line, row, index))
+        line_nums.append(line)
+        if episode_column:
+            ids.append(row[header.index(episode_column)].strip())
     if not values:
         raise DensnavError(f"{p}: no data rows")
     data = np.asarray(values, dtype=np.float64)
@@ -244,6 +239,51 @@ def import_csv(
         state_names=list(state_columns), control_names=list(control_columns),
         source=str(p), sampling=sampling, box=box, overwrite=overwrite,
     )
+
+
+def _csv_text(p: Path) -> str:
+    """The text of the CSV file ``p``: UTF-8, a leading byte-order mark (Excel's) dropped; a
+    UTF-16 or binary file is refused naming the file."""
+    raw = p.read_bytes()
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise DensnavError(f"{p}: the file is UTF-16; save it as UTF-8 (CSV UTF-8 in Excel)")
+    if b"\x00" in raw:
+        raise DensnavError(f"{p}: binary data (NUL bytes), not a UTF-8 CSV text file")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise DensnavError(
+            f"{p}: line {line} is not UTF-8 (byte 0x{raw[exc.start]:02x}); save the file as "
+            "UTF-8"
+        ) from None
+
+
+def _check_column_roles(p: Path, state: list[str], control: list[str],
+                        xdot: list[str] | None, time: str | None, episode: str | None) -> None:
+    """Every column in one role only, and once in it."""
+    seen: dict[str, str] = {}
+    roles = [("state", state), ("control", control), ("xdot", xdot or []),
+             ("time", [time] if time else []), ("episode", [episode] if episode else [])]
+    for role, cols in roles:
+        for col in cols:
+            if col in seen:
+                both = role if seen[col] == role else f"{seen[col]} and {role}"
+                raise DensnavError(f"{p}: column '{col}' is given twice (as {both})")
+            seen[col] = role
+
+
+def _numbers(p: Path, line: int, row: list[str], index: dict[str, int]) -> list[float]:
+    """The wanted cells of one CSV row as floats (a non-number names file, line and column)."""
+    rec = []
+    for col, k in index.items():
+        cell = row[k].strip()
+        try:
+            rec.append(float(cell))
+        except ValueError:
+            raise DensnavError(f"{p}: line {line}, column '{col}': {cell!r} is not a number"
+                               ) from None
+    return rec
 
 
 def import_npz(
@@ -325,8 +365,11 @@ def _read_npz(p: Path, x_key: str, u_key: str, xdot_key: str | None, episode_key
         raise DensnavError(f"{p}: no such NPZ file")
     try:
         npz = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:
         raise DensnavError(f"{p}: not a readable .npz file ({exc})") from exc
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise DensnavError(f"{p}: a single .npy array, not an .npz archive of named arrays "
+                           "(save with numpy.savez(path, x=..., u=...))")
     with npz:
         keys = set(npz.files)
 
@@ -339,9 +382,15 @@ def _read_npz(p: Path, x_key: str, u_key: str, xdot_key: str | None, episode_key
                         f"{p}: missing key '{key}' (keys: {', '.join(sorted(keys))})"
                     )
                 return None
-            arr = npz[key]
-            if not np.issubdtype(arr.dtype, np.number) and key not in (episode_key,):
-                raise DensnavError(f"{p}: key '{key}' is not numeric (dtype {arr.dtype})")
+            try:
+                arr = npz[key]
+            except (ValueError, OSError, EOFError) as exc:  # object / pickled arrays, bad zip
+                raise DensnavError(f"{p}: key '{key}' cannot be read without pickle ({exc})"
+                                   ) from None
+            if key != episode_key and (not np.issubdtype(arr.dtype, np.number)
+                                       or np.iscomplexobj(arr)):
+                what = "complex" if np.iscomplexobj(arr) else "not numeric"
+                raise DensnavError(f"{p}: key '{key}' is {what} (dtype {arr.dtype})")
             return arr
 
         x = get(x_key, required=True).astype(np.float64)
@@ -355,12 +404,17 @@ def _read_npz(p: Path, x_key: str, u_key: str, xdot_key: str | None, episode_key
             else (get("episode_ends") if ids is None else None)
         )
         if dt is None and "dt" in keys:
-            dt = float(np.asarray(npz["dt"]).reshape(-1)[0])
+            dt_arr = get("dt")
+            if dt_arr.size != 1:
+                raise DensnavError(f"{p}: key 'dt' must be one number, got shape {dt_arr.shape}")
+            dt = float(dt_arr.reshape(-1)[0])
     if x.ndim == 1:
         x = x[:, None]
     if u.ndim == 1:
         u = u[:, None]
     N = x.shape[0]
+    if N == 0:
+        raise DensnavError(f"{p}: '{x_key}' has no rows (no samples to import)")
     if x.ndim != 2:
         raise DensnavError(f"{p}: '{x_key}' must be (N, n), got shape {x.shape}")
     if u.ndim != 2 or u.shape[0] != N:

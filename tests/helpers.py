@@ -5,6 +5,7 @@ depend on load."""
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from densnav.cli import main
 from densnav_data.dataset_writer import DatasetWriter
 from densnav_data.geometry import Box
 
@@ -80,3 +82,62 @@ def cpu_hog(processes: int | None = None) -> Iterator[None]:
             proc.kill()
         for proc in procs:
             proc.wait()
+
+
+# ------------------------------------------------------------------ hostile inputs
+def checksums(root: Path) -> dict[str, str]:
+    """SHA-256 of every file under ``root`` (relative path -> digest); folders as ``DIR/``."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = str(p.relative_to(root))
+        out[rel] = "DIR/" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def assert_refused(capsys, root: Path, argv: list[str], *fragments: str) -> str:
+    """Run ``densnav ARGV`` in-process and check that it refused cleanly: exit 2, stderr ending
+    with one ``densnav CMD: error: ...`` line holding every fragment, no traceback, and every
+    file under ``root`` byte-identical afterwards with nothing added. Returns that line."""
+    before = checksums(root)
+    capsys.readouterr()
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse rejects the command line
+        rc = exc.code
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert rc == 2, (rc, err)
+    assert "Traceback" not in err and lines, err
+    last = lines[-1]
+    assert last.startswith(f"densnav {argv[0]}: error: "), err
+    for fragment in fragments:
+        assert fragment in last, (fragment, last)
+    after = checksums(root)
+    assert {k: v for k, v in after.items() if k in before} == before, "a file changed"
+    assert sorted(set(after) - set(before)) == [], "files left behind"
+    return last
+
+
+HOSTILE_PROBLEM_EVALUATION = "\n[evaluation]\nhorizon = 0.5\ncontrol_dt = 0.1\nn_rollouts = 4\n"
+
+
+def build_hostile_base(root: Path, problem_text: str) -> Path:
+    """Valid inputs for the hostile-input tests, small enough to be copied per case:
+    ``p.toml`` (Example 2, a short evaluation), ``d.zarr`` (6 exact episodes of x' = u),
+    ``m.npz`` (legendre:2 fit of it), ``c.npz`` (an 8 x 8 chain controller) and ``run/`` (a
+    run folder of ``c.npz``)."""
+    head, _, _ = problem_text.partition("[evaluation]")
+    (root / "p.toml").write_text(head + HOSTILE_PROBLEM_EVALUATION)
+    X, U, Xd, ends = zoh_single_integrator(np.random.default_rng(0), 6, 30, 0.05)
+    write_dataset(root / "d.zarr", X, U, Xd, ends, 0.05, robot="velocity")
+    steps = [
+        ["fit", str(root / "d.zarr"), "--dictionary", "legendre:2", "--out", str(root / "m.npz"),
+         "--quiet"],
+        ["synthesize", "--problem", str(root / "p.toml"), "--model", "analytic:single-integrator",
+         "--cells", "8", "--out", str(root / "c.npz")],
+        ["evaluate", "--problem", str(root / "p.toml"), "--controller", str(root / "c.npz"),
+         "--out", str(root / "run"), "--reference-rollouts", "0", "--quiet"],
+    ]
+    for argv in steps:
+        assert main(argv) == 0, argv
+    return root

@@ -251,6 +251,14 @@ def run(args: argparse.Namespace) -> int:
             f"  {result.n_truncated} episodes truncated at the box, {result.n_dropped} dropped; "
             f"{result.samples_per_second:,.0f} samples/s"
         )
+    if result.n_dropped:
+        print(
+            f"densnav collect: warning: {result.n_dropped} of {result.n_dropped + result.n_episodes}"
+            f" episodes were dropped: their first step left the domain box lo={list(box.lo)} "
+            f"hi={list(box.hi)}; widen it with --box-lo/--box-hi (for a full-state robot, the "
+            "velocity bounds too) or start inside it with --initial",
+            file=sys.stderr,
+        )
     if result.interrupted:
         print(
             f"densnav collect: interrupted after {result.n_episodes} episodes; {result.path} is a "
