@@ -165,7 +165,7 @@ def test_utf8_bom_is_stripped(capsys, tmp_path):
 def test_dropped_episodes_are_reported(capsys, tmp_path):
     """Episodes starting outside the box are dropped: the summary warns with the remedy."""
     rc = main(["collect", str(tmp_path / "d.zarr"), "--episodes", "8", "--steps", "20",
-               "--initial", "gaussian:0.95,0.95,0.3", "--threads", "1"])
+               "--initial", "gaussian:0.995,0.995,0.002", "--threads", "1"])
     err = capsys.readouterr().err
     assert rc == 0
     assert "dropped" in err and "--initial" in err and "--box-lo" in err

@@ -253,8 +253,9 @@ def run(args: argparse.Namespace) -> int:
         )
     if result.n_dropped:
         print(
-            f"densnav collect: warning: {result.n_dropped} of {result.n_dropped + result.n_episodes}"
-            f" episodes were dropped: their first step left the domain box lo={list(box.lo)} "
+            f"densnav collect: warning: {result.n_dropped} of "
+            f"{result.n_dropped + result.n_episodes} episodes were dropped: their first step "
+            f"left the domain box lo={list(box.lo)} "
             f"hi={list(box.hi)}; widen it with --box-lo/--box-hi (for a full-state robot, the "
             "velocity bounds too) or start inside it with --initial",
             file=sys.stderr,
