@@ -8,10 +8,12 @@ never leaves a half-written artifact, and read with ``allow_pickle=False``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ import numpy as np
 
 from densnav_data.atomic import usual_mode
 from densnav_data.errors import DensnavError
+from densnav_data.limits import check_memory
 
 _HEADER_KEY = "__header__"
 
@@ -103,6 +106,41 @@ def write_artifact(
     return path
 
 
+@contextlib.contextmanager
+def header_fields(path: Any, kind: str) -> Iterator[None]:
+    """Turn a loader's TypeError / KeyError / ValueError / IndexError / AttributeError on a
+    crafted header (a field of the wrong JSON type, a missing field) into one
+    :class:`DensnavError` line naming the file."""
+    try:
+        yield
+    except DensnavError as exc:
+        if str(path) in str(exc):
+            raise
+        raise DensnavError(f"{path}: {exc}") from exc
+    except KeyError as exc:
+        raise DensnavError(f"{path}: malformed {kind} artifact (missing field {exc})") from exc
+    except (TypeError, ValueError, IndexError, AttributeError) as exc:
+        first = (str(exc).splitlines() or [""])[0][:160]
+        raise DensnavError(f"{path}: malformed {kind} artifact (a field of the wrong type or "
+                           f"shape: {first})") from exc
+
+
+def _unpacked_bytes(path: Path) -> int:
+    """The bytes the arrays of the ``.npz`` file ``path`` take once read, from their ``.npy``
+    headers (read before any data, so a small file of huge compressed arrays is refused)."""
+    total = 0
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                else:
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            total += int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    return total
+
+
 def read_artifact(path: str | os.PathLike, kind: str | None = None, *,
                   max_schema_version: int = 1) -> Artifact:
     """Read and validate an artifact of ``kind`` (None: of any kind; see :attr:`Artifact.kind`).
@@ -116,12 +154,16 @@ def read_artifact(path: str | os.PathLike, kind: str | None = None, *,
     if not path.is_file():
         raise DensnavError(f"{path}: no such file")
     try:
+        check_memory(f"{path}: reading the artifact's arrays", _unpacked_bytes(path),
+                     "is this file a densnav artifact?")
         with np.load(path, allow_pickle=False) as npz:
             if _HEADER_KEY not in npz.files:
                 raise DensnavError(f"{path}: not a densnav artifact (no header)")
             header = json.loads(npz[_HEADER_KEY].tobytes().decode())
+            if not isinstance(header, dict):
+                raise DensnavError(f"{path}: artifact header is not a JSON object")
             arrays = {k: npz[k] for k in npz.files if k != _HEADER_KEY}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, UnicodeDecodeError) as exc:
         if isinstance(exc, DensnavError):
             raise
         raise DensnavError(f"{path}: not a readable densnav artifact ({exc})") from exc

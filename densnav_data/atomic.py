@@ -19,8 +19,8 @@ from pathlib import Path
 
 from densnav_data.errors import DensnavError
 
-__all__ = ["atomic_dir", "check_replaceable", "commit_dir", "discard_dir", "staging_dir",
-           "staging_dirs", "usual_mode"]
+__all__ = ["atomic_dir", "check_output_file", "check_replaceable", "commit_dir", "discard_dir",
+           "staging_dir", "staging_dirs", "usual_mode"]
 
 
 def check_replaceable(path: str | os.PathLike, overwrite: bool,
@@ -49,6 +49,24 @@ def check_replaceable(path: str | os.PathLike, overwrite: bool,
         raise DensnavError(f"{p}: already holds {held}; pass --overwrite to replace it")
     if not ours:
         raise DensnavError(f"{p}: exists and is not {what}; refusing to overwrite it")
+    return p
+
+
+def check_output_file(path: str | os.PathLike, overwrite: bool, option: str = "--out") -> Path:
+    """Refuse a file destination that exists (unless ``overwrite``), is a folder, or lies under
+    something that is not a folder; checked before any work is done."""
+    p = Path(path)
+    if p.is_dir():
+        raise DensnavError(f"{option} {p}: is a folder, expected a file name")
+    if p.exists() and not overwrite:
+        raise DensnavError(f"{option} {p}: already exists; pass --overwrite to replace it")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DensnavError(f"{option} {p}: {parent} is not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise DensnavError(f"{option} {p}: folder {parent} is not writable")
+            break
     return p
 
 

@@ -17,6 +17,7 @@ from densnav_data.dataset import SAMPLINGS, DatasetWriter, prepare_output
 from densnav_data.errors import DensnavError, check_finite
 from densnav_data.geometry import Box
 from densnav_data.provenance import provenance
+from densnav_data.textfiles import read_utf8
 
 DT_RTOL = 1e-6
 
@@ -190,7 +191,7 @@ def import_csv(
         )
     _check_column_roles(p, state_columns, control_columns, xdot_columns, time_column,
                         episode_column)
-    reader = csv.reader(_csv_text(p).splitlines())
+    reader = csv.reader(read_utf8(p, "CSV").splitlines())
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
@@ -239,24 +240,6 @@ def import_csv(
         state_names=list(state_columns), control_names=list(control_columns),
         source=str(p), sampling=sampling, box=box, overwrite=overwrite,
     )
-
-
-def _csv_text(p: Path) -> str:
-    """The text of the CSV file ``p``: UTF-8, a leading byte-order mark (Excel's) dropped; a
-    UTF-16 or binary file is refused naming the file."""
-    raw = p.read_bytes()
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
-        raise DensnavError(f"{p}: the file is UTF-16; save it as UTF-8 (CSV UTF-8 in Excel)")
-    if b"\x00" in raw:
-        raise DensnavError(f"{p}: binary data (NUL bytes), not a UTF-8 CSV text file")
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = raw[: exc.start].count(b"\n") + 1
-        raise DensnavError(
-            f"{p}: line {line} is not UTF-8 (byte 0x{raw[exc.start]:02x}); save the file as "
-            "UTF-8"
-        ) from None
 
 
 def _check_column_roles(p: Path, state: list[str], control: list[str],

@@ -22,6 +22,7 @@ constant function (``rbf:grid=10,width=0.25``), and an orthonormalised wrapper o
 from __future__ import annotations
 
 import itertools
+import math
 import re
 from typing import Any, Protocol, runtime_checkable
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box, as_rows
+from densnav_data.limits import MAX_DEGREE, MAX_DICTIONARY, check_count
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.rbf import RBFDictionary, parse_mrrbf_spec
 
@@ -89,8 +91,11 @@ class _PolynomialDictionary:
     kind = ""
 
     def __init__(self, box: Box, degree: int) -> None:
-        if degree < 0:
-            raise DensnavError(f"{self.kind}: degree must be >= 0, got {degree}")
+        if not isinstance(degree, int | np.integer) or isinstance(degree, bool) or degree < 0:
+            raise DensnavError(f"{self.kind}: degree must be an integer >= 0, got {degree!r}")
+        check_count(f"{self.kind}:{degree} degree", int(degree), MAX_DEGREE)
+        check_count(f"{self.kind}:{degree} in {box.n} dimensions: the number of functions",
+                    math.comb(int(degree) + box.n, box.n), MAX_DICTIONARY)
         self.box = box
         self.degree = int(degree)
         self.indices = total_degree_indices(box.n, self.degree)
@@ -273,6 +278,8 @@ def make_dictionary(spec: str | dict[str, Any], box: Box) -> Dictionary:
     """
     if isinstance(spec, dict):
         return dictionary_from_dict(spec, box)
+    if not isinstance(spec, str):
+        raise DensnavError(f"dictionary spec must be a string like 'legendre:8', got {spec!r}")
     spec = spec.strip()
     if spec.startswith("ortho:"):
         return OrthonormalDictionary(make_dictionary(spec[len("ortho:") :], box))
@@ -325,4 +332,7 @@ def dictionary_from_dict(d: dict[str, Any], box: Box | None = None) -> Dictionar
             )
     except KeyError as exc:
         raise DensnavError(f"dictionary description is missing field {exc}") from exc
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise DensnavError(f"dictionary description has a field of the wrong type ({exc})"
+                           ) from exc
     raise DensnavError(f"dictionary kind {kind!r} is unknown (legendre, monomial, rbf, ortho)")

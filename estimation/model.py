@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.artifact import read_artifact, write_artifact
+from densnav_data.artifact import header_fields, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
 from densnav_data.provenance import provenance as make_provenance
@@ -196,11 +196,20 @@ class OperatorModel:
     def load(cls, path: str | os.PathLike) -> OperatorModel:
         """Read an operator-model artifact."""
         art = read_artifact(path, KIND)
+        with header_fields(path, KIND):
+            return cls._from_artifact(art, path)
+
+    @classmethod
+    def _from_artifact(cls, art: Any, path: str | os.PathLike) -> OperatorModel:
         h = art.header
         try:
             dictionary = dictionary_from_dict(h["dictionary"])
         except KeyError as exc:
             raise DensnavError(f"{path}: operator model header lacks {exc}") from exc
+        for key in ("data", "diagnostics", "settings", "provenance"):
+            if not isinstance(h.get(key) or {}, dict):
+                raise DensnavError(f"{path}: operator model header field {key!r} must be an "
+                                   f"object, got {type(h[key]).__name__}")
         stats = None
         if "stats_G" in art.arrays:
             stats = SufficientStatistics.from_arrays(art.arrays)

@@ -16,6 +16,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box, as_rows
+from densnav_data.limits import MAX_DICTIONARY, check_count
 
 __all__ = ["RBFDictionary", "multiresolution_rbf", "parse_mrrbf_spec", "patch_centers"]
 
@@ -60,6 +61,10 @@ class RBFDictionary:
     @classmethod
     def on_grid(cls, box: Box, per_dim: int, width: float, constant: bool = True) -> RBFDictionary:
         """Centres on a ``per_dim``^n grid spanning the box (faces included)."""
+        if per_dim < 1:
+            raise DensnavError(f"rbf: grid must be >= 1 centre per axis, got {per_dim}")
+        check_count(f"rbf:grid={per_dim} in {box.n} dimensions: the number of functions",
+                    per_dim ** box.n, MAX_DICTIONARY)
         return cls(
             box, box.grid(per_dim), width, constant, label=f"rbf:grid={per_dim},width={width:g}"
         )

@@ -9,6 +9,7 @@ Gaussian kernel estimate). Each has ``pdf(X) -> (N,)``, ``sample(rng, N) -> (N, 
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box, as_rows
+from densnav_data.textfiles import read_utf8
 from estimation.quadrature import box_quadrature
 from synthesis.spec import check_keys, kind_of, number, vector
 
@@ -167,6 +169,21 @@ class SampleDensity(InitialDensity):
         return self.mass * features(self.points).mean(axis=0)
 
 
+def _read_points(path: Path, where: str) -> np.ndarray:
+    """The points of a ``samples`` file: an ``.npy`` array or comma-separated numbers."""
+    try:
+        if path.suffix == ".npy":
+            pts = np.load(path, allow_pickle=False)
+        else:
+            pts = np.loadtxt(io.StringIO(read_utf8(path, "CSV")), delimiter=",", ndmin=2)
+    except (ValueError, OSError, EOFError) as exc:
+        first = (str(exc).splitlines() or [""])[0][:120]
+        raise DensnavError(f"{where}: {path} is not an array of numbers ({first})") from None
+    if not np.issubdtype(pts.dtype, np.number) or np.iscomplexobj(pts):
+        raise DensnavError(f"{where}: {path} holds {pts.dtype} values, expected real numbers")
+    return pts
+
+
 def parse_initial(d: dict[str, Any], box: Box, where: str = "initial", base_dir: Path | None = None
                   ) -> InitialDensity:
     """Build delta_0 from its table; centres must lie in the domain."""
@@ -207,8 +224,7 @@ def parse_initial(d: dict[str, Any], box: Box, where: str = "initial", base_dir:
             path = base_dir / path
         if not path.is_file():
             raise DensnavError(f"{where}.file: {path} does not exist")
-        pts = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=",", ndmin=2)
-        pts = as_rows(pts, n, f"{where}.file {path}")
+        pts = as_rows(_read_points(path, f"{where}.file"), n, f"{where}.file {path}")
         if not np.all(box.contains(pts)):
             raise DensnavError(f"{where}.file {path}: some initial states lie outside the domain")
         mass = number(d.get("mass", 1.0), f"{where}.mass", positive=True)

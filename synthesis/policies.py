@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from densnav_data.artifact import Artifact, read_artifact
+from densnav_data.artifact import Artifact, header_fields, read_artifact
 from densnav_data.errors import DensnavError
 from synthesis.absorbing import STABILIZED_KIND, StabilizedController
 from synthesis.alternating import PolynomialFeedback
@@ -61,7 +61,8 @@ def load_policy(path: str | os.PathLike) -> Any:
     if loader is None:
         raise DensnavError(f"{path}: artifact kind {art.kind!r} is not a policy; policy kinds: "
                            f"{sorted(POLICY_KINDS)}")
-    return loader(art)
+    with header_fields(path, art.kind):
+        return loader(art)
 
 
 def save_policy(policy: Any, path: str | os.PathLike, overwrite: bool = True) -> Path:

@@ -15,6 +15,9 @@ import numpy as np
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box, as_rows
 from densnav_data.jsonable import jsonable
+from densnav_data.limits import MAX_GRID_CELLS, check_count
+from densnav_data.textfiles import read_utf8
+from sim.robots import builtin_name
 from synthesis.actuation import RobotKind, kind_of_robot, u_max_array
 from synthesis.densities import InitialDensity, parse_initial
 from synthesis.objective import ObjectiveTerm, parse_term
@@ -27,6 +30,53 @@ SYNTHESIS_KEYS = ("method", "cells", "interpolation", "dictionary", "solver", "g
                   "boundary_points", "quadrature_nodes", "floor", "ridge", "orthonormalize",
                   "certificate", "boundary_flux")
 EVALUATION_KEYS = ("horizon", "control_dt", "n_rollouts", "seed")
+
+
+def _integer(value: Any, where: str, minimum: int) -> int:
+    """An integer (not a bool, not a float) >= ``minimum``."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise DensnavError(f"{where}: expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_synthesis(table: dict[str, Any], n: int, where: str) -> None:
+    """Types and sizes of the ``[synthesis]`` grid sizes (``grid``: points per axis of the
+    paper program's collocation grid; ``cells``: the chain grid, a number or one per axis)."""
+    if "grid" in table:
+        grid = _integer(table["grid"], f"{where}.grid", 2)
+        check_count(f"{where}.grid = {grid} in {n} dimensions: the grid points", grid ** n,
+                    MAX_GRID_CELLS)
+    if "cells" in table:
+        cells = table["cells"]
+        per_axis = cells if isinstance(cells, list) else [cells] * n
+        if len(per_axis) != n:
+            raise DensnavError(f"{where}.cells: expected {n} numbers, got {cells!r}")
+        total = 1
+        for c in per_axis:
+            total *= _integer(c, f"{where}.cells", 2)
+        check_count(f"{where}.cells = {cells}: the grid cells", total, MAX_GRID_CELLS)
+
+
+def _check_evaluation(table: dict[str, Any], where: str) -> None:
+    """Types of the ``[evaluation]`` defaults."""
+    for key in ("horizon", "control_dt"):
+        if key in table:
+            number(table[key], f"{where}.{key}", positive=True)
+    if "n_rollouts" in table:
+        _integer(table["n_rollouts"], f"{where}.n_rollouts", 2)
+    if "seed" in table:
+        _integer(table["seed"], f"{where}.seed", 0)
+
+
+def _robot_file(robot: str, base_dir: Path | None, where: str) -> Path:
+    """A user MJCF named by the problem: a path relative to the problem file's folder."""
+    path = Path(robot).expanduser()
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    if not path.is_file():
+        raise DensnavError(f"{where}: {robot!r} is neither a built-in robot (velocity, force, "
+                           f"flow, flow:SPEC) nor an MJCF file ({path} not found)")
+    return path
 
 
 class NavigationProblem:
@@ -96,10 +146,14 @@ class NavigationProblem:
             parse_region(r, self.box, f"{source}: unsafe[{k}]", k) for k, r in enumerate(uns)]
         self.synthesis = dict(spec.get("synthesis", {}))
         check_keys(self.synthesis, SYNTHESIS_KEYS, f"{source}: synthesis")
+        _check_synthesis(self.synthesis, n, f"{source}: synthesis")
         self.stabilization = dict(spec.get("stabilization", {"kind": "none"}))
         self.stabilization.setdefault("kind", "none")
         self.evaluation = dict(spec.get("evaluation", {}))
         check_keys(self.evaluation, EVALUATION_KEYS, f"{source}: evaluation")
+        _check_evaluation(self.evaluation, f"{source}: evaluation")
+        if builtin_name(self.robot) is None:
+            self.robot = str(_robot_file(self.robot, base_dir, f"{source}: robot"))
         for r in self.unsafe:
             if r.gamma == 0 and r.contains(self.equilibrium[None])[0]:
                 raise DensnavError(f"{source}: unsafe region {r.name!r} (gamma = 0) contains the "
@@ -113,7 +167,7 @@ class NavigationProblem:
         if not path.is_file():
             raise DensnavError(f"{path}: no such problem file")
         try:
-            spec = tomllib.loads(path.read_text())
+            spec = tomllib.loads(read_utf8(path, "TOML"))
         except tomllib.TOMLDecodeError as exc:
             raise DensnavError(f"{path}: not valid TOML ({exc})") from exc
         return cls(spec, source=str(path), base_dir=path.parent)

@@ -62,7 +62,7 @@ DEFAULT_DICTIONARY = "ortho:rbf:grid=10,width=0.25"
 ABSORBING_KEYS = ("kind", "radius", "gain", "multiplier", "alpha", "budget", "circle_points",
                   "disk_nodes", "floor")
 
-__all__ = ["KINDS", "stabilize", "synthesize_absorbing"]
+__all__ = ["KINDS", "check_stabilization_table", "stabilize", "synthesize_absorbing"]
 
 
 # ----------------------------------------------------------------------------- mechanism (a)
@@ -263,26 +263,37 @@ def stabilize(problem: NavigationProblem, operators: GeneratorOperators,
     measured with legendre:8 the alternating Galerkin prediction is 28 % optimistic).
     """
     table = {**problem.stabilization, **overrides}
-    kind = table.pop("kind", "none")
+    kind = check_stabilization_table(problem, table)
+    table.pop("kind", None)
     table_dict = table.pop("dictionary", None)
     if dictionary is None:
         dictionary = table_dict or DEFAULT_DICTIONARY
     if kind == "absorbing":
         opts = {k: v for k, v in table.items() if k in ABSORBING_KEYS}
-        unknown = sorted(set(table) - set(ABSORBING_KEYS) - {"grid", "quadrature_nodes",
-                                                             "boundary"})
-        if unknown:
-            raise DensnavError(f"{problem.source}: stabilization: unknown key(s) {unknown} for "
-                               f"kind 'absorbing'; allowed: {sorted(ABSORBING_KEYS)}")
         extra = {k: table[k] for k in ("grid", "quadrature_nodes", "boundary") if k in table}
         if opts.get("multiplier") is False:  # TOML has no null: multiplier = false turns it off
             opts["multiplier"] = None
         return synthesize_absorbing(problem, operators, dictionary, **opts, **extra)
     if kind == "alternating":
-        unknown = sorted(set(table) - set(ALTERNATING_KEYS))
-        if unknown:
-            raise DensnavError(f"{problem.source}: stabilization: unknown key(s) {unknown} for "
-                               f"kind 'alternating'; allowed: {sorted(ALTERNATING_KEYS)}")
         return synthesize_alternating(problem, operators, dictionary, **table)
-    raise DensnavError(f"{problem.source}: stabilization.kind {kind!r} is not one of {KINDS} "
-                       "('none' is the plain program: synthesis.synthesize)")
+    raise DensnavError(f"{problem.source}: stabilization.kind 'none' is the plain program "
+                       "(synthesis.synthesize)")
+
+
+def check_stabilization_table(problem: NavigationProblem, table: dict[str, Any] | None = None
+                              ) -> str:
+    """The kind of the problem's ``[stabilization]`` table (or of ``table``), its keys checked
+    against the kind's (a one-line :class:`DensnavError` naming the file otherwise)."""
+    table = dict(problem.stabilization if table is None else table)
+    kind = table.pop("kind", "none")
+    table.pop("dictionary", None)
+    if kind not in KINDS:
+        raise DensnavError(f"{problem.source}: stabilization.kind {kind!r} is not one of {KINDS} "
+                           "('none' is the plain program: synthesis.synthesize)")
+    allowed = {"none": (), "absorbing": ABSORBING_KEYS + ("grid", "quadrature_nodes", "boundary"),
+               "alternating": ALTERNATING_KEYS}[kind]
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise DensnavError(f"{problem.source}: stabilization: unknown key(s) {unknown} for "
+                           f"kind {kind!r}; allowed: {sorted(set(allowed) - {'kind'})}")
+    return str(kind)

@@ -11,15 +11,16 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from densnav import fit_report as fr
-from densnav_data.dataset import TrajectoryDataset
+from densnav_data.atomic import check_output_file
+from densnav_data.dataset import CHUNK_ROWS, TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
+from densnav_data.limits import check_memory
 from estimation import diagnostics as diag
 from estimation.bootstrap import bootstrap_dataset
 from estimation.dictionaries import make_dictionary
@@ -216,14 +217,24 @@ def _comparisons(report: dict[str, Any], est: Any, ds: TrajectoryDataset, fit: t
     report["bootstrap"] = boot.summary(est.fields_) if boot is not None else None
 
 
+def check_fit_memory(dictionary: Any, ds: TrajectoryDataset) -> None:
+    """Refuse a fit whose largest arrays exceed the memory limit (:mod:`densnav_data.limits`):
+    per chunk of rows the dictionary values and derivatives, (rows, D, n + 2), and the Gram
+    and cross-moment matrices of the D (m + 1) regressors, a few copies."""
+    D, n, m = dictionary.n_features, ds.n_state, ds.n_inputs
+    rows = min(ds.n_samples, CHUNK_ROWS)
+    need = 8.0 * (rows * D * (n + 2) * (m + 1) + 4 * (D * (m + 1)) ** 2)
+    check_memory(f"fit with {dictionary.spec} ({D:,} functions) on {ds.n_samples:,} samples",
+                 need, "use a smaller --dictionary")
+
+
 def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     """Run the fit described by ``args``; write the model; return the report."""
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise DensnavError(f"{out}: already exists; pass --overwrite to replace it")
+    out = check_output_file(args.out, args.overwrite)
     t0 = time.perf_counter()
     ds = TrajectoryDataset.open(args.dataset)
     dictionary, box = _dictionary(args, ds)
+    check_fit_memory(dictionary, ds)
     train, held = _split(ds.n_episodes, args.holdout)
     est, mode = _fit(args, ds, dictionary, train)
     fit_seconds = time.perf_counter() - t0

@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+import math
 from typing import Any
 
+from densnav_data.atomic import check_output_file
 from densnav_data.errors import DensnavError
 from estimation.model import load_operators
 from synthesis import NavigationProblem, synthesize
 from synthesis.chain.solve import SOLVERS as CHAIN_SOLVERS
 from synthesis.methods import SYNTHESIS_METHODS, method_of
+from synthesis.stabilization import check_stabilization_table
 from synthesis.synthesizer import SOLVERS as PAPER_SOLVERS
 
 DESCRIPTION = """\
@@ -97,6 +99,8 @@ def method_options(args: argparse.Namespace, method: str) -> dict[str, Any]:
         raise DensnavError(f"--solver {args.solver}: method {method!r} solves with one of "
                            f"{list(solvers)}")
     out = {k: v for k, v in mine.items() if v is not None}
+    if "hold" in out and not (math.isfinite(out["hold"]) and out["hold"] > 0):
+        raise DensnavError(f"--hold must be a finite number > 0 (s), got {out['hold']:g}")
     if args.solver is not None:
         out["solver"] = args.solver
     if method == "chain" and args.cells is not None and len(args.cells) == 1:
@@ -119,10 +123,14 @@ def describe(result: Any, method: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``densnav synthesize``."""
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise DensnavError(f"--out {out}: already exists (pass --overwrite)")
+    out = check_output_file(args.out, args.overwrite)
     problem = NavigationProblem.from_toml(args.problem)
+    if check_stabilization_table(problem) != "none":
+        raise DensnavError(
+            f"{args.problem}: [stabilization] kind {problem.stabilization['kind']!r} is applied "
+            "by `densnav demo` (synthesis.stabilization.stabilize); `densnav synthesize` solves "
+            "the plain program: set kind = \"none\" or drop the table"
+        )
     method = method_of(problem, args.method)
     options = method_options(args, method)
     operators = load_operators(args.model, args.mode)
