@@ -23,7 +23,7 @@ from densnav.metrics import compute_metrics, format_metrics_table, write_metrics
 from densnav.recording import write_recording
 from densnav_data.artifact import read_artifact
 from densnav_data.errors import DensnavError, check_int
-from densnav_data.limits import MAX_ROLLOUTS, check_memory
+from densnav_data.limits import MAX_ROLLOUTS, check_count, check_memory
 from densnav_data.provenance import provenance
 from sim.batched import simulate_closed_loop
 from sim.robots import load_robot
@@ -218,13 +218,16 @@ def rollout_count(requested: int | None, problem: NavigationProblem) -> int:
     else 500 (0 is refused, not taken as "the default")."""
     if requested is None:
         requested = (getattr(problem, "evaluation", {}) or {}).get("n_rollouts", 500)
-    return check_int("rollouts", requested, minimum=2, maximum=MAX_ROLLOUTS)
+    n = check_int("rollouts", requested, minimum=2)
+    check_count("rollouts", n, MAX_ROLLOUTS, "evaluate in several runs with different --seed")
+    return n
 
 
 def check_rollouts(n_rollouts: int, horizon: float, control_dt: float, n: int, m: int) -> None:
     """Refuse ``n_rollouts`` below 2 (no standard error) or above the limits of
     :mod:`densnav_data.limits` (count, and memory of the trajectories and their metrics)."""
-    check_int("n_rollouts", n_rollouts, minimum=2, maximum=MAX_ROLLOUTS)
+    check_int("n_rollouts", n_rollouts, minimum=2)
+    check_count("n_rollouts", n_rollouts, MAX_ROLLOUTS)
     steps = max(1, round(horizon / control_dt)) + 1
     # states and inputs of every rollout, and about two copies of them in the metrics
     check_memory(f"evaluation of {n_rollouts:,} rollouts x {steps:,} steps",
@@ -297,6 +300,10 @@ def evaluate(
     control_dt = _positive("control_dt",
                            control_dt if control_dt is not None else ev.get("control_dt", 0.1))
     check_int("seed", seed)
+    if convergence_radius is not None:
+        _positive("convergence radius", convergence_radius)
+    if substeps is not None:
+        check_int("substeps", substeps, minimum=1)
     check_int("reference_rollouts", reference_rollouts)
     check_int("reference_transcribed", reference_transcribed)
     if X0 is None:

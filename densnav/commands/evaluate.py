@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +20,14 @@ from densnav.commands.options import add_closed_loop_options, command_parser
 from densnav.evaluation import (
     REFERENCE_TRANSCRIBED,
     check_controller_matches,
+    dataset_provenance,
     evaluate,
     rollout_count,
 )
 from densnav.metrics import is_run_folder
 from densnav_data.atomic import atomic_dir, check_replaceable
 from densnav_data.errors import DensnavError
+from sim.robots import load_robot
 from synthesis.baselines import make_baseline
 from synthesis.policies import load_policy
 from synthesis.problem import NavigationProblem
@@ -89,9 +93,11 @@ def run(args: argparse.Namespace) -> int:
     policy = policy_from_spec(args.controller, problem)
     check_controller_matches(problem, policy, where=f"--controller {args.controller}")
     n = rollout_count(args.rollouts, problem)
+    robot = load_robot(args.robot if args.robot is not None else problem.robot)
+    check_learned_on(robot, policy, args)
     with atomic_dir(out, overwrite=args.overwrite, is_ours=is_run_folder,
                     what="a run folder") as staging:
-        result = _evaluate(args, problem, policy, n)
+        result = _evaluate(args, problem, policy, robot, n)
         saved = result.save(staging, recording=not args.no_recording,
                             figure=not args.no_figure)
     paths = {key: out / path.name for key, path in saved.items()}
@@ -108,10 +114,29 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _evaluate(args: argparse.Namespace, problem: NavigationProblem, policy: Any, n: int) -> Any:
-    """The closed-loop evaluation ``args`` ask for, its settings recorded in its provenance."""
+def check_learned_on(robot: Any, policy: Any, args: argparse.Namespace) -> None:
+    """Refuse to run the problem's robot when the controller was learned on another one (its
+    operator model records the robot's model hash); with an explicit ``--robot``, warn."""
+    data = dataset_provenance(policy) or {}
+    learned = data.get("model_hash")
+    if not learned or learned == robot.model_hash:
+        return
+    what = (f"--controller {args.controller} was learned on robot {data.get('robot')!r} (model "
+            f"hash {str(learned)[:12]}, dataset {data.get('path')}), not on {robot.name!r} "
+            f"(hash {robot.model_hash[:12]})")
+    if args.robot is None:
+        raise DensnavError(f"{what}; pass --robot with that robot's MJCF (or name) to evaluate "
+                           "it, or fit a model on data of this robot")
+    print(f"densnav evaluate: warning: {what}; evaluating on --robot {args.robot} as asked",
+          file=sys.stderr)
+
+
+def _evaluate(args: argparse.Namespace, problem: NavigationProblem, policy: Any, robot: Any,
+              n: int) -> Any:
+    """The closed-loop evaluation ``args`` ask for, its settings recorded in its provenance;
+    a note on stderr when the physics timestep is not the one of the user's MJCF."""
     result = evaluate(
-        problem, policy, robot=args.robot, n_rollouts=n, horizon=args.horizon,
+        problem, policy, robot=robot, n_rollouts=n, horizon=args.horizon,
         control_dt=args.control_dt, seed=args.seed, substeps=args.substeps,
         convergence_radius=args.radius, reference_rollouts=args.reference_rollouts,
         reference_transcribed=args.reference_transcribed,
@@ -119,4 +144,10 @@ def _evaluate(args: argparse.Namespace, problem: NavigationProblem, policy: Any,
     )
     result.provenance["settings"].update({"problem_file": str(args.problem),
                                           "controller": str(args.controller)})
+    used = float(result.rollouts.timestep)
+    if robot.path is not None and not math.isclose(used, float(robot.timestep), rel_tol=1e-9):
+        print(f"densnav evaluate: note: physics timestep {used:g} s, not the {robot.timestep:g} s"
+              f" of {robot.path}: {result.rollouts.substeps} steps per control period of "
+              f"{result.rollouts.control_dt:g} s (measured exact enough; --substeps sets the "
+              "count)", file=sys.stderr)
     return result

@@ -14,6 +14,17 @@ def add_closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
 
 
+def port_number(text: str) -> int:
+    """``--port``: a TCP port, 1..65535 (argparse reports anything else on one line)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port (1..65535)")
+    return port
+
+
 def command_parser(subparsers: argparse._SubParsersAction, name: str, help: str,
                    description: str, epilog: str) -> argparse.ArgumentParser:
     """The subcommand's parser, its examples in ``epilog`` printed as written."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from densnav.commands.options import command_parser
+from densnav.commands.options import command_parser, port_number
 from densnav.replay import find_recording, launch, summarize, viewer_command
 
 EPILOG = """\
@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     mode.add_argument("--web", action="store_true", help="serve the web viewer on localhost")
     mode.add_argument("--print", dest="print_only", action="store_true",
                       help="summarise the recording without a viewer")
-    p.add_argument("--port", type=int, default=9090, help="web viewer port (default 9090)")
+    p.add_argument("--port", type=port_number, default=9090, help="web viewer port (default 9090)")
     p.add_argument("--dry-run", action="store_true",
                    help="print the viewer command instead of running it")
     p.set_defaults(func=run)
