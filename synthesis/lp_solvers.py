@@ -9,6 +9,9 @@ the modelling layer where it models: the QP variant with a ridge on z, solved by
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 from typing import Any
 
@@ -62,13 +65,38 @@ def _stacked(mats: dict[str, Any]) -> tuple[sp.csr_matrix, np.ndarray, np.ndarra
     return sp.vstack(parts, format="csr"), np.concatenate(upper), np.concatenate(lower), n_eq
 
 
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Silence C-level writes to stdout (the HiGHS banner on the first construction)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def quiet_highs() -> Any:
+    """A HiGHS instance that prints nothing (not its banner either: every solver's console
+    output is off unless asked for, so ``--json`` output stays one JSON document)."""
+    import highspy
+
+    with _stdout_silenced():
+        h = highspy.Highs()
+    h.setOptionValue("output_flag", False)
+    return h
+
+
 def _highs(mats: dict[str, Any], verbose: bool, options: dict[str, Any]) -> tuple[str, Any]:
     """HiGHS on ``min -c.z s.t. lower <= A z <= upper`` (default solver ``ipm``)."""
     import highspy
 
     A, upper, lower, _ = _stacked(mats)
     A = A.tocsc()
-    solver = highspy.Highs()
+    solver = quiet_highs()
     inf = solver.inf
     model = highspy.HighsModel()
     lp = model.lp_

@@ -68,10 +68,11 @@ def _check_evaluation(table: dict[str, Any], where: str) -> None:
         _integer(table["seed"], f"{where}.seed", 0)
 
 
-def _robot_file(robot: str, base_dir: Path | None, where: str) -> Path:
-    """A user MJCF named by the problem: a path relative to the problem file's folder."""
+def _robot_file(robot: str, base_dir: Path, where: str) -> Path:
+    """A user MJCF named by a problem file: a path relative to that file's folder (not to the
+    working directory)."""
     path = Path(robot).expanduser()
-    if not path.is_absolute() and base_dir is not None:
+    if not path.is_absolute():
         path = base_dir / path
     if not path.is_file():
         raise DensnavError(f"{where}: {robot!r} is neither a built-in robot (velocity, force, "
@@ -152,7 +153,7 @@ class NavigationProblem:
         self.evaluation = dict(spec.get("evaluation", {}))
         check_keys(self.evaluation, EVALUATION_KEYS, f"{source}: evaluation")
         _check_evaluation(self.evaluation, f"{source}: evaluation")
-        if builtin_name(self.robot) is None:
+        if builtin_name(self.robot) is None and base_dir is not None:  # a file, not a mapping
             self.robot = str(_robot_file(self.robot, base_dir, f"{source}: robot"))
         for r in self.unsafe:
             if r.gamma == 0 and r.contains(self.equilibrium[None])[0]:

@@ -4,7 +4,10 @@ the culprit, exit 2, no traceback, every file as it was (checksums, nothing adde
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -13,6 +16,9 @@ import pytest
 from helpers import assert_refused
 
 from densnav_data.artifact import read_artifact, write_artifact
+from synthesis.problem import NavigationProblem
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _dataset_attr(w: Path, **changes) -> None:
@@ -233,3 +239,28 @@ def test_hostile_synthesize_options(capsys, w, case):
         else:
             argv += extra[k:k + 2]
     assert_refused(capsys, w, argv, *fragments)
+
+
+def test_relative_robot_path_is_the_problem_files(w, monkeypatch, tmp_path_factory):
+    """robot = "r.xml" in a problem file means r.xml beside that file, whatever the working
+    directory."""
+    (w / "sub").mkdir()
+    (w / "sub" / "r.xml").write_text("<mujoco/>")
+    text = (w / "p.toml").read_text().replace('robot = "velocity"',
+                                              'robot = "r.xml"\nrobot_kind = "velocity"')
+    (w / "sub" / "p.toml").write_text(text)
+    monkeypatch.chdir(tmp_path_factory.mktemp("elsewhere"))
+    assert NavigationProblem.from_toml(w / "sub" / "p.toml").robot == str(w / "sub" / "r.xml")
+
+
+@pytest.mark.parametrize("method", [["--method", "paper", "--dictionary", "legendre:3"],
+                                    ["--solver", "lp"]], ids=["paper-highs", "chain-lp"])
+def test_synthesize_json_is_one_json_document(w, method):
+    """No solver banner on stdout (C-level writes included: a subprocess): stdout parses."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "densnav.cli", "synthesize", "--problem", str(w / "p.toml"),
+         "--model", "analytic:single-integrator", "--out", str(w / "j.npz"), "--json", *method]
+        + ([] if "paper" in method else ["--cells", "8"]),
+        capture_output=True, text=True, env=os.environ | {"PYTHONPATH": str(REPO)}, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["status"] == "optimal"

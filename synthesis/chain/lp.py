@@ -16,9 +16,6 @@ primal feasible, and dual feasible for the optimal policy when no occupation row
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 from dataclasses import dataclass
 
 import highspy
@@ -28,6 +25,7 @@ import scipy.sparse as sp
 from densnav_data.errors import DensnavError
 from synthesis.chain.chain import ControlledChain, Policy
 from synthesis.chain.iteration import greedy
+from synthesis.lp_solvers import quiet_highs
 
 #: HiGHS simplex strategies used (HiGHS option ``simplex_strategy``)
 DUAL_SIMPLEX, PRIMAL_SIMPLEX = 1, 4
@@ -36,28 +34,6 @@ DUAL_SIMPLEX, PRIMAL_SIMPLEX = 1, 4
 FEASIBILITY_TOL = 1e-10
 #: occupancy below this fraction of the largest counts as zero when recovering the policy
 RHO_ZERO = 1e-14
-
-
-@contextlib.contextmanager
-def _stdout_silenced():
-    """Silence C-level writes to stdout (the HiGHS banner on the first construction)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
-
-
-def quiet_highs() -> highspy.Highs:
-    """A HiGHS instance that prints nothing."""
-    with _stdout_silenced():
-        h = highspy.Highs()
-    h.setOptionValue("output_flag", False)
-    return h
 
 
 @dataclass
