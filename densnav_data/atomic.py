@@ -107,14 +107,15 @@ def commit_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
     """
     tmp, final = Path(tmp), Path(final)
     aside = None
-    if final.exists():
-        aside = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
-        os.rename(final, aside / final.name)
     try:
+        if final.exists():
+            aside = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+            os.rename(final, aside / final.name)
         os.rename(tmp, final)
-    except BaseException:
+    except BaseException:  # Ctrl-C or an error between the renames: put the old one back
         if aside is not None:
-            os.rename(aside / final.name, final)
+            if (aside / final.name).exists() and not final.exists():
+                os.rename(aside / final.name, final)
             shutil.rmtree(aside, ignore_errors=True)
         raise
     if aside is not None:

@@ -240,7 +240,11 @@ class DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close("complete")
-        else:
+        if exc_type is not None:
             self.abort()
+            return
+        try:
+            self.close("complete")
+        except BaseException:  # Ctrl-C while closing: the old store (or none) stays
+            self.abort()
+            raise

@@ -356,12 +356,12 @@ def collect(
             f"hi={list(box.hi)} at their first step and were dropped "
             "(give --box-lo/--box-hi or --initial inside it)"
         )
-    writer.close(
-        "interrupted" if interrupted else "complete",
-        episodes_attempted=done,
-        n_truncated=n_trunc,
-        n_dropped=n_drop,
-    )
+    try:
+        writer.close("interrupted" if interrupted else "complete", episodes_attempted=done,
+                     n_truncated=n_trunc, n_dropped=n_drop)
+    except BaseException:  # Ctrl-C while publishing: the old store (or none) stays
+        writer.abort()
+        raise
     return CollectResult(
         path=writer.path,
         n_episodes_requested=int(n_episodes),

@@ -123,12 +123,12 @@ HOSTILE_PROBLEM_EVALUATION = "\n[evaluation]\nhorizon = 0.5\ncontrol_dt = 0.1\nn
 
 def build_hostile_base(root: Path, problem_text: str) -> Path:
     """Valid inputs for the hostile-input tests, small enough to be copied per case:
-    ``p.toml`` (Example 2, a short evaluation), ``d.zarr`` (6 exact episodes of x' = u),
+    ``p.toml`` (Example 2, a short evaluation), ``d.zarr`` (16 exact episodes of x' = u),
     ``m.npz`` (legendre:2 fit of it), ``c.npz`` (an 8 x 8 chain controller) and ``run/`` (a
     run folder of ``c.npz``)."""
     head, _, _ = problem_text.partition("[evaluation]")
     (root / "p.toml").write_text(head + HOSTILE_PROBLEM_EVALUATION)
-    X, U, Xd, ends = zoh_single_integrator(np.random.default_rng(0), 6, 30, 0.05)
+    X, U, Xd, ends = zoh_single_integrator(np.random.default_rng(0), 16, 40, 0.05)
     write_dataset(root / "d.zarr", X, U, Xd, ends, 0.05, robot="velocity")
     steps = [
         ["fit", str(root / "d.zarr"), "--dictionary", "legendre:2", "--out", str(root / "m.npz"),
