@@ -161,25 +161,25 @@ class DatasetWriter:
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         T = x.shape[0] if x.ndim == 2 else -1
+        where = f"{self.path} episode {self.n_appended}"
         if x.ndim != 2 or x.shape[1] != self.n or T == 0:
-            raise DensnavError(f"episode x must have shape (T>0, {self.n}), got {x.shape}")
+            raise DensnavError(f"{where}: x must have shape (T>0, {self.n}), got {x.shape}")
         if u.shape != (T, self.m):
-            raise DensnavError(f"episode u must have shape ({T}, {self.m}), got {u.shape}")
+            raise DensnavError(f"{where}: u must have shape ({T}, {self.m}), got {u.shape}")
         rows = {"x": x, "u": u}
         if self.has_xdot:
             if xdot is None:
-                raise DensnavError("episode xdot is required (dataset was created with xdot)")
+                raise DensnavError(f"{where}: xdot is required (dataset was created with xdot)")
             xdot = np.asarray(xdot, dtype=np.float64)
             if xdot.shape != (T, self.n):
                 raise DensnavError(
-                    f"episode xdot must have shape ({T}, {self.n}), got {xdot.shape}"
-                )
+                    f"{where}: xdot must have shape ({T}, {self.n}), got {xdot.shape}")
             rows["xdot"] = xdot
         if t is None:
             t = (np.arange(T) + 1.0) * float(self._root.attrs["dt"])
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         if t.shape != (T,):
-            raise DensnavError(f"episode t must have shape ({T},), got {t.shape}")
+            raise DensnavError(f"{where}: t must have shape ({T},), got {t.shape}")
         rows["t"] = t
         for name, val in rows.items():
             check_finite(

@@ -109,7 +109,10 @@ class NavigationProblem:
         check_keys(dom, ("lo", "hi"), f"{source}: domain", ("lo", "hi"))
         lo = vector(dom["lo"], None, f"{source}: domain.lo")
         hi = vector(dom["hi"], len(lo), f"{source}: domain.hi")
-        self.box = Box(tuple(lo), tuple(hi))
+        try:
+            self.box = Box(tuple(lo), tuple(hi))
+        except DensnavError as exc:
+            raise DensnavError(f"{source}: domain: {exc}") from None
         n = self.box.n
         self.equilibrium = vector(spec.get("equilibrium", np.zeros(n)), n, f"{source}: equilibrium")
         if not self.box.contains(self.equilibrium[None])[0]:

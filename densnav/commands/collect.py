@@ -167,7 +167,10 @@ def _box(args: argparse.Namespace, robot):
             f"--box-lo/--box-hi need {robot.n_state} values for robot {robot.name}, got "
             f"{len(lo)} and {len(hi)}"
         )
-    return Box(tuple(lo), tuple(hi))
+    try:
+        return Box(tuple(lo), tuple(hi))
+    except DensnavError as exc:
+        raise DensnavError(f"--box-lo/--box-hi: {exc}") from None
 
 
 def initial_states(spec: str, box: Box) -> InitialStates:

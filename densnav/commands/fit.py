@@ -235,6 +235,8 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     ds = TrajectoryDataset.open(args.dataset)
     dictionary, box = _dictionary(args, ds)
     check_fit_memory(dictionary, ds)
+    if ds.n_samples == 0:
+        raise DensnavError(f"{args.dataset}: no samples to fit (0 committed episodes)")
     train, held = _split(ds.n_episodes, args.holdout)
     est, mode = _fit(args, ds, dictionary, train)
     fit_seconds = time.perf_counter() - t0
