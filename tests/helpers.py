@@ -9,6 +9,7 @@ import hashlib
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -141,3 +142,22 @@ def build_hostile_base(root: Path, problem_text: str) -> Path:
     for argv in steps:
         assert main(argv) == 0, argv
     return root
+
+
+def signal_when(proc: subprocess.Popen, ready, sig: int, pause: float = 0.0,
+                timeout: float = 60) -> bytes:
+    """Send ``sig`` to ``proc`` once ``ready()`` holds (after ``pause`` s), wait for it to end
+    and return its stderr; the process is killed if anything fails on the way."""
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the process never got ready"
+            time.sleep(0.05)
+        time.sleep(pause)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return err or b""

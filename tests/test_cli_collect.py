@@ -6,11 +6,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import signal_when
 
 from densnav.cli import main
 from densnav_data.atomic import staging_dirs
@@ -197,18 +197,8 @@ def test_cli_ctrl_c_exit_status(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
-    try:
-        deadline = time.monotonic() + 60
-        while not any((d / "meta" / "episode_ends" / "zarr.json").exists()
-                      for d in staging_dirs(out)):
-            assert proc.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    err = signal_when(proc, lambda: any((d / "meta" / "episode_ends" / "zarr.json").exists()
+                                        for d in staging_dirs(out)), signal.SIGINT, pause=0.5)
     assert proc.returncode == 130
     assert "valid dataset" in err.decode() and "Traceback" not in err.decode()
     ds = TrajectoryDataset.open(out)

@@ -81,25 +81,22 @@ NPZ_CASES = {
 }
 
 
-@pytest.mark.parametrize("overwrite", [False, True], ids=["new", "overwrite"])
-@pytest.mark.parametrize("case", sorted(CSV_CASES))
-def test_hostile_csv(capsys, w, case, overwrite):
-    setup, extra, fragments = CSV_CASES[case]
-    src = setup(w)
-    out = w / "d.zarr" if overwrite else w / "new.zarr"
-    argv = ["collect", str(out), "--from-csv", src, *IMPORT, *extra, "--quiet"]
-    assert_refused(capsys, w, argv + (["--overwrite"] if overwrite else []), *fragments)
+IMPORT_CASES = {f"csv-{k}": v for k, v in CSV_CASES.items()} | {
+    f"npz-{k}": v for k, v in NPZ_CASES.items()}
 
 
 @pytest.mark.parametrize("overwrite", [False, True], ids=["new", "overwrite"])
-@pytest.mark.parametrize("case", sorted(NPZ_CASES))
-def test_hostile_npz(capsys, w, case, overwrite):
-    setup, extra, fragments = NPZ_CASES[case]
+@pytest.mark.parametrize("case", sorted(IMPORT_CASES))
+def test_hostile_import(capsys, w, case, overwrite):
+    """A bad log refused; with --overwrite the old dataset d.zarr stays byte-identical."""
+    setup, extra, fragments = IMPORT_CASES[case]
     src = setup(w)
     out = w / "d.zarr" if overwrite else w / "new.zarr"
-    argv = ["collect", str(out), "--from-npz", src, "--dt", "0.1", *extra, "--quiet"]
-    if case in ("negative-dt", "string-dt"):
-        argv.remove("--dt"), argv.remove("0.1")
+    if case.startswith("csv-"):
+        source = ["--from-csv", src, *IMPORT]
+    else:  # a dt in the file is read only without --dt
+        source = ["--from-npz", src] + ([] if case.endswith("-dt") else ["--dt", "0.1"])
+    argv = ["collect", str(out), *source, *extra, "--quiet"]
     assert_refused(capsys, w, argv + (["--overwrite"] if overwrite else []), *fragments)
 
 

@@ -15,11 +15,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from helpers import checksums
+from helpers import checksums, signal_when
 
 import densnav.evaluation
 import densnav.pipeline
@@ -133,16 +132,8 @@ def test_evaluate_sigint_from_outside(w):
          "--rollouts", "2000", "--horizon", "200", "--reference-rollouts", "0", "--quiet"],
         env=os.environ | {"PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 60
-        while not any(p.name.startswith(".run.writing-") for p in w.iterdir()):
-            assert proc.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    err = signal_when(proc, lambda: any(p.name.startswith(".run.writing-") for p in w.iterdir()),
+                      signal.SIGINT)
     assert proc.returncode == 130, err.decode()
     assert checksums(w / "run") == before
     assert [p.name for p in w.iterdir() if p.name.startswith(".")] == []
