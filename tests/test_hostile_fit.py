@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import assert_refused
+from helpers import assert_refused, write_dataset, zoh_single_integrator
 
+from densnav.cli import main
 from densnav_data.artifact import read_artifact, write_artifact
 from synthesis.problem import NavigationProblem
 
@@ -264,3 +265,13 @@ def test_synthesize_json_is_one_json_document(w, method):
         capture_output=True, text=True, env=os.environ | {"PYTHONPATH": str(REPO)}, check=False)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["status"] == "optimal"
+
+
+def test_samples_outside_the_box_are_reported(capsys, w, tmp_path):
+    """A dataset whose rows leave its recorded domain: fit warns, naming the count and box."""
+    X, U, Xd, ends = zoh_single_integrator(np.random.default_rng(1), 16, 40, 0.05)
+    write_dataset(tmp_path / "o.zarr", X * 3.0, U, Xd * 3.0, ends, 0.05)
+    assert main(["fit", str(tmp_path / "o.zarr"), "--dictionary", "legendre:2", "--out",
+                 str(tmp_path / "o.npz"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "outside its domain box" in err and "o.zarr" in err

@@ -237,6 +237,7 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     check_fit_memory(dictionary, ds)
     if ds.n_samples == 0:
         raise DensnavError(f"{args.dataset}: no samples to fit (0 committed episodes)")
+    outside = warn_outside_box(ds)
     train, held = _split(ds.n_episodes, args.holdout)
     est, mode = _fit(args, ds, dictionary, train)
     fit_seconds = time.perf_counter() - t0
@@ -247,6 +248,7 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     L = est.generators_
     report: dict[str, Any] = {
         "dataset": str(args.dataset),
+        "samples_outside_box": outside,
         "dictionary": dictionary.spec,
         "D": dictionary.n_features,
         "n_inputs": int(L.shape[0] - 1),
@@ -330,6 +332,21 @@ def _print_report(r: dict[str, Any]) -> None:
           f"{bs['seed']}): {bs['level']:.0%} interval half-width, RMS over the box, per f_j "
           f"[{per}]")
     p(f"  {r['seconds']:.2f} s (fit {r['seconds_fit']:.2f} s)")
+
+
+def warn_outside_box(ds: TrajectoryDataset) -> int:
+    """Warn on stderr when samples lie outside the dataset's domain box (the dictionary is
+    scaled to it: a polynomial grows fast outside); returns their count."""
+    box = ds.box
+    if box is None or ds.n_samples == 0:
+        return 0
+    outside = int((~box.contains(ds.x)).sum())
+    if outside:
+        print(f"densnav fit: warning: {outside:,} of {ds.n_samples:,} samples of {ds.path} lie "
+              f"outside its domain box lo={list(box.lo)} hi={list(box.hi)} (noisy positions "
+              "near the edge do this; a dictionary is scaled to the box): check the attribute "
+              "'domain'", file=sys.stderr)
+    return outside
 
 
 def run(args: argparse.Namespace) -> int:
