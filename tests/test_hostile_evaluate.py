@@ -15,6 +15,7 @@ from helpers import assert_refused
 
 from densnav.cli import main
 from densnav_data.artifact import read_artifact, write_artifact
+from densnav_data.atomic import usual_mode
 
 
 def _foreign(w: Path) -> Path:
@@ -166,3 +167,11 @@ def test_metrics_json_is_a_run_folder_marker(w):
     doc = json.loads((w / "run" / "metrics.json").read_text())
     assert doc["schema"] == "densnav.metrics"
     shutil.rmtree(w / "run")
+
+
+def test_outputs_get_the_usual_permissions(w):
+    """Artifacts and run folders are not left 0600 / 0700 by their temporary names."""
+    assert (w / "c.npz").stat().st_mode & 0o777 == usual_mode()
+    assert (w / "m.npz").stat().st_mode & 0o777 == usual_mode()
+    assert (w / "run").stat().st_mode & 0o777 == usual_mode(directory=True)
+    assert (w / "d.zarr").stat().st_mode & 0o777 == usual_mode(directory=True)
