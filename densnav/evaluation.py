@@ -299,13 +299,13 @@ def evaluate(
     horizon = _positive("horizon", horizon if horizon is not None else ev.get("horizon", 500.0))
     control_dt = _positive("control_dt",
                            control_dt if control_dt is not None else ev.get("control_dt", 0.1))
-    check_int("seed", seed)
+    check_int("seed (--seed)", seed)
     if convergence_radius is not None:
-        _positive("convergence radius", convergence_radius)
+        _positive("convergence radius (--radius)", convergence_radius)
     if substeps is not None:
-        check_int("substeps", substeps, minimum=1)
-    check_int("reference_rollouts", reference_rollouts)
-    check_int("reference_transcribed", reference_transcribed)
+        check_int("substeps (--substeps)", substeps, minimum=1)
+    check_int("reference rollouts (--reference-rollouts)", reference_rollouts)
+    check_int("reference transcribed (--reference-transcribed)", reference_transcribed)
     if X0 is None:
         check_rollouts(n_rollouts, horizon, control_dt, problem.box.n, len(problem.u_max))
     if robot is None or isinstance(robot, (str, Path)):

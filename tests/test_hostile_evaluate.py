@@ -5,7 +5,9 @@ failed ``--overwrite`` may touch."""
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -13,6 +15,7 @@ import numpy as np
 import pytest
 from helpers import assert_refused
 
+import densnav.evaluation
 from densnav.cli import main
 from densnav_data.artifact import read_artifact, write_artifact
 from densnav_data.atomic import usual_mode
@@ -45,13 +48,13 @@ EVALUATE = {
     "rollouts-memory": (None, ["--rollouts", "90000", "--horizon", "5000"],
                         ["needs about", "GiB", "limit"]),
     "seed-negative": (None, ["--seed", "-1"], ["seed"]),
-    "reference-negative": (None, ["--reference-rollouts", "-3"], ["reference_rollouts"]),
-    "transcribed-negative": (None, ["--reference-transcribed", "-1"], ["reference_transcribed"]),
+    "reference-negative": (None, ["--reference-rollouts", "-3"], ["--reference-rollouts"]),
+    "transcribed-negative": (None, ["--reference-transcribed", "-1"], ["--reference-transcribed"]),
     "horizon-zero": (None, ["--horizon", "0"], ["horizon"]),
     "horizon-nan": (None, ["--horizon", "nan"], ["horizon"]),
     "control-dt-negative": (None, ["--control-dt", "-1"], ["control_dt"]),
     "substeps-zero": (None, ["--substeps", "0"], ["substeps"]),
-    "radius-negative": (None, ["--radius", "-1"], ["radius"]),
+    "radius-negative": (None, ["--radius", "-1"], ["--radius"]),
     "out-run-folder": (None, ["--out", "run"], ["run", "--overwrite"]),
     "out-foreign-metrics": (_foreign, ["--out", "mine"], ["mine", "something else"]),
     "out-foreign-overwrite": (_foreign, ["--out", "mine", "--overwrite"], ["mine", "not a run"]),
@@ -175,3 +178,22 @@ def test_outputs_get_the_usual_permissions(w):
     assert (w / "m.npz").stat().st_mode & 0o777 == usual_mode()
     assert (w / "run").stat().st_mode & 0o777 == usual_mode(directory=True)
     assert (w / "d.zarr").stat().st_mode & 0o777 == usual_mode(directory=True)
+
+
+def _os_error(errno_code: int):
+    def fail(*args, **kwargs):
+        raise OSError(errno_code, os.strerror(errno_code), "disk-or-permission")
+    return fail
+
+
+@pytest.mark.parametrize("where,code", [
+    ("write_metrics", errno.ENOSPC), ("write_recording", errno.EACCES),
+    ("closed_loop_figure", errno.EROFS)], ids=["disk-full", "permission", "read-only"])
+def test_os_error_while_saving_is_one_line(capsys, w, monkeypatch, where, code):
+    """An OS error in the save phase (tests run as root, so it is injected): one line naming
+    the file and the reason, exit 2, and the old run folder intact."""
+    monkeypatch.setattr(densnav.evaluation, where, _os_error(code))
+    assert_refused(capsys, w, ["evaluate", "--problem", str(w / "p.toml"), "--controller",
+                               str(w / "c.npz"), "--out", str(w / "run"), "--overwrite",
+                               "--reference-rollouts", "0", "--quiet"],
+                   "disk-or-permission", os.strerror(code))
