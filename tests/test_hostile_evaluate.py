@@ -197,3 +197,21 @@ def test_os_error_while_saving_is_one_line(capsys, w, monkeypatch, where, code):
                                str(w / "c.npz"), "--out", str(w / "run"), "--overwrite",
                                "--reference-rollouts", "0", "--quiet"],
                    "disk-or-permission", os.strerror(code))
+
+
+def _bench_output(w: Path) -> Path:
+    (w / "bench").mkdir()
+    (w / "bench" / "results.json").write_text('{"schema": "densnav.benchmark_suite"}\n')
+    (w / "bench" / "table.txt").write_text("old table\n")
+    return w / "bench"
+
+
+@pytest.mark.parametrize("extra,fragments", [
+    ([], ["bench", "--overwrite"]),
+    (["--overwrite", "--problems", "nowhere"], ["nowhere"]),
+    (["--overwrite", "--rollouts", "1"], ["--rollouts"]),
+], ids=["exists", "overwrite-bad-problem", "overwrite-bad-rollouts"])
+def test_hostile_bench_output(capsys, w, extra, fragments):
+    """An earlier suite output is refused, and survives a failed --overwrite run whole."""
+    out = _bench_output(w)
+    assert_refused(capsys, w, ["bench", "--out", str(out), "--quiet", *extra], *fragments)

@@ -15,6 +15,15 @@ from densnav_data.jsonable import jsonable
 from densnav_data.provenance import provenance
 
 
+def is_bench_folder(path: Path) -> bool:
+    """Whether ``path`` holds a suite's output (``results.json`` of the suite's schema)."""
+    try:
+        doc = json.loads((Path(path) / "results.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("schema") == "densnav.benchmark_suite"
+
+
 def write_suite(
     result: SuiteResult, out_dir: str | Path, *, figures: bool = True
 ) -> dict[str, Path]:

@@ -19,6 +19,8 @@ from densnav.benchmark import (
     run_suite,
     write_suite,
 )
+from densnav.benchmark.output import is_bench_folder
+from densnav_data.atomic import atomic_dir
 from densnav_data.errors import DensnavError
 
 
@@ -62,7 +64,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the paper program's dictionary spec (default: each problem's "
                         "[synthesis] dictionary)")
     p.add_argument("--out", default=None,
-                   help="output folder (default runs/bench-<UTC time>)")
+                   help="output folder (default runs/bench-<UTC time>; written under a "
+                        "temporary name and renamed when complete)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing suite output at --out (kept if this run fails)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the delta_0 samples")
     p.add_argument("--all-problems", action="store_true",
                    help="also run paper-absorbing on problems with unsafe sets (~40 s each; "
@@ -89,8 +94,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / time.strftime(
         "bench-%Y%m%dT%H%M%SZ", time.gmtime())
     t0 = time.perf_counter()
-    result = run_suite(args.problems, args.methods, settings)
-    paths = write_suite(result, out, figures=not args.no_figures)
+    with atomic_dir(out, overwrite=args.overwrite, is_ours=is_bench_folder,
+                    what="a benchmark output") as staging:
+        result = run_suite(args.problems, args.methods, settings)
+        written = write_suite(result, staging, figures=not args.no_figures)
+    paths = {k: out / v.relative_to(staging) for k, v in written.items()}
     print(result.table())
     print(f"\n{len(result.rows)} runs in {time.perf_counter() - t0:.1f} s; seed {args.seed}, "
           f"{args.rollouts} rollouts per problem ({settings.backend}), reference on "
