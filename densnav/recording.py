@@ -25,15 +25,24 @@ other coordinates at the equilibrium for the fields (m, u, rho) and projected fo
 ``/domain/rollouts/trails``    LineStrips2D of each shown rollout's recent path, per frame
 ``/domain/rollouts/paths``     LineStrips2D of the full decimated paths (static)
 ``/domain/center_trajectory``  LineStrips2D of the rollout from the centre of delta_0 (static)
+``/domain/center_start``       Points2D its start, labelled (static)
 ``/occupancy/empirical``       DepthImage: histogram of all rollouts over [0, T] (eq. 9 measure)
-``/occupancy/transported``     DepthImage: histogram of the rollouts at each frame (P_t delta_0)
+``/occupancy/transported``     DepthImage: histogram of the rollouts at each frame (P_t delta_0),
+                               on cells 4 pixels wide
 ``/occupancy/controller``      DepthImage: the controller's rho, when it exposes one (static)
+
+The occupancy images' colour range is clipped at the 95th percentile of their occupied cells
+(the cell the robots park in holds nearly all the occupation); the values are unchanged.
+Labels of points that would overlap (a target on the equilibrium) are merged into one.
 ``/metrics/series/<name>``     Scalars over sim_time (running objective, fractions, |u|)
 ``/metrics/final/<key>``       Scalars at sim_time = T, equal to metrics.json
 ``/summary``                   TextDocument with the metrics table (static)
 
 Recording properties: ``problem``, ``controller``, ``dataset``, ``evaluation``,
 ``display_frame`` (JSON strings).
+
+The stored blueprint (:func:`_blueprint`) opens paused at the first time with the side panels
+collapsed; the running objective has its own plot, apart from the series of order one.
 """
 
 from __future__ import annotations
@@ -95,25 +104,79 @@ def _properties(result, extra: dict[str, Any] | None) -> dict[str, dict[str, str
     return props
 
 
-def _blueprint(rrb: Any) -> Any:
+#: the metric series drawn on one axis with the running objective kept apart (0..J vs 0..~1)
+OBJECTIVE_SERIES = "objective_running"
+#: share of the occupied cells below the top of the occupancy images' colour range (the target
+#: cell holds almost all the occupation and would make every other cell black)
+OCCUPANCY_QUANTILE = 0.95
+#: the transported histogram P_t delta_0 is drawn on cells this many pixels wide
+TRANSPORT_BLOCK = 4
+
+
+def _blueprint(rrb: Any, series: list[str], has_rho: bool) -> Any:
+    """The stored layout: the domain on the left; on the right the running objective, the other
+    series on their own axis, the occupancy images side by side, the metrics table. The side
+    panels start collapsed and the time panel paused (the viewer opens at the first time)."""
+    others = [f"/metrics/series/{n}" for n in series if n != OBJECTIVE_SERIES]
+    marks = ["/domain/unsafe/**", "/domain/boundary", "/domain/equilibrium",
+             "/domain/objective_peaks"]
+    occupancy = [
+        rrb.Spatial2DView(origin="/", name="occupation over [0, T], all rollouts",
+                          contents=["/occupancy/empirical", *marks]),
+        rrb.Spatial2DView(origin="/", name="rollouts at t (P_t delta_0)",
+                          contents=["/occupancy/transported", *marks]),
+    ]
+    if has_rho:
+        occupancy.append(rrb.Spatial2DView(origin="/", name="controller's rho",
+                                           contents=["/occupancy/controller", *marks]))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(
-                origin="/domain", name="domain: m(x,t), vector field, rollouts",
-            ),
+            rrb.Spatial2DView(origin="/domain",
+                              name="domain: m(x,t) (viridis), closed-loop field, rollouts"),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/metrics/series", name="metrics over time"),
-                rrb.Spatial2DView(
-                    origin="/", name="occupancy density rho",
-                    contents=["/occupancy/**", "/domain/unsafe/**", "/domain/equilibrium",
-                              "/domain/boundary"],
-                ),
+                rrb.TimeSeriesView(origin="/metrics/series", name="running objective int m dt",
+                                   contents=[f"/metrics/series/{OBJECTIVE_SERIES}"],
+                                   plot_legend=rrb.PlotLegend(visible=False)),
+                rrb.TimeSeriesView(origin="/metrics/series",
+                                   name="rate m, |u|, distance to equilibrium, fractions",
+                                   contents=others,
+                                   plot_legend=rrb.PlotLegend(corner="RightTop")),
+                rrb.Horizontal(*occupancy),
                 rrb.TextDocumentView(origin="/summary", name="metrics"),
+                row_shares=[1, 1, 1.3, 0.8],
             ),
             column_shares=[3, 2],
         ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE, play_state="paused"),
         collapse_panels=False,
     )
+
+
+def _clipped_range(images: np.ndarray) -> tuple[float, float]:
+    """Colour range (0, the OCCUPANCY_QUANTILE of the occupied cells' values) of density images:
+    the cells the robots only pass through stay visible next to the one they park in."""
+    occupied = images[images > 0]
+    if occupied.size == 0:
+        return 0.0, 1.0
+    return 0.0, float(max(np.quantile(occupied, OCCUPANCY_QUANTILE), 1e-300))
+
+
+def _labelled(points: list[tuple[str, np.ndarray]], reach: np.ndarray) -> list[str]:
+    """One label per point with the labels of points closer than ``reach`` (display units,
+    per axis) merged onto the first of them (the others get an empty label): a target on
+    the equilibrium reads "equilibrium = objective peak" instead of two labels on top of
+    each other."""
+    labels = [name for name, _ in points]
+    for i, (_, pi) in enumerate(points):
+        if not labels[i]:
+            continue
+        for j in range(i + 1, len(points)):
+            if labels[j] and np.all(np.abs(points[j][1] - pi) < reach):
+                labels[i] = f"{labels[i]} = {labels[j]}"
+                labels[j] = ""
+    return labels
 
 
 @dataclass
@@ -126,6 +189,7 @@ class _Scene:
     X: np.ndarray  # (R, K, 2) rollouts in the (x1, x2) plane
     show: np.ndarray  # the drawn rollouts
     fidx: np.ndarray  # the animation frames' sample indices
+    rho: np.ndarray | None = None  # the controller's occupancy density on the pixel centres
 
     @property
     def problem(self) -> Any:
@@ -133,7 +197,8 @@ class _Scene:
 
 
 def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
-    """Static: the domain, unsafe sets, equilibrium, objective peaks, the paths."""
+    """Static: the domain, unsafe sets, equilibrium, objective peaks, the paths, the trajectory
+    from the centre of delta_0 (labelled at its start; coinciding labels merged)."""
     problem, frame = sc.problem, sc.frame
     rec.log("domain/boundary", rr.LineStrips2D([frame.to_display(problem.box.outline())],
                                                 colors=[200, 200, 200]), static=True)
@@ -143,29 +208,36 @@ def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
                 rr.LineStrips2D([frame.to_display(region.shape.outline())], colors=[230, 40, 40],
                                 radii=0.6, labels=[f"{region.name} (gamma {region.gamma:g})"]),
                 static=True)
-    eq = np.asarray(problem.equilibrium, float)
-    rec.log("domain/equilibrium", rr.Points2D(frame.to_display(eq[None, :2]), radii=1.5,
-                                               colors=[255, 255, 255], labels=["equilibrium"]),
-            static=True)
-    peaks = [np.asarray(tm.basis.center, float)[:2] for tm in problem.terms
+    eq = frame.to_display(np.asarray(problem.equilibrium, float)[None, :2])[0]
+    peaks = [frame.to_display(np.asarray(tm.basis.center, float)[:2]) for tm in problem.terms
              if getattr(tm.basis, "center", None) is not None]
+    centre = sc.result.center_rollout
+    start = [] if centre is None else [("start: centre of delta_0",
+                                        frame.to_display(centre[0, :2]))]
+    points = [("equilibrium", eq), *(("objective peak", p) for p in peaks), *start]
+    # a label is about 30 x 4 display units at the default size (100 pixels per axis)
+    labels = _labelled(points, np.array([0.3, 0.06]) * frame.pixels)
+    rec.log("domain/equilibrium", rr.Points2D(eq[None], radii=1.5, colors=[255, 255, 255],
+                                               labels=labels[:1]), static=True)
     if peaks:
-        rec.log("domain/objective_peaks", rr.Points2D(frame.to_display(np.array(peaks)),
-                                                       radii=1.5, colors=[255, 200, 0],
-                                                       labels=["objective peak"] * len(peaks)),
-                static=True)
-    if sc.result.center_rollout is not None:
+        rec.log("domain/objective_peaks",
+                rr.Points2D(np.array(peaks), radii=1.5, colors=[255, 200, 0],
+                            labels=labels[1:1 + len(peaks)]), static=True)
+    if centre is not None:
         rec.log("domain/center_trajectory",
-                rr.LineStrips2D([frame.to_display(sc.result.center_rollout[:, :2])],
-                                colors=[255, 255, 255],
-                                radii=0.5, labels=["from the centre of delta_0"]), static=True)
+                rr.LineStrips2D([frame.to_display(centre[:, :2])], colors=[255, 150, 0],
+                                radii=0.6), static=True)
+        rec.log("domain/center_start", rr.Points2D(start[0][1][None], radii=1.2,
+                                                    colors=[255, 150, 0], labels=labels[-1:]),
+                static=True)
     paths = frame.to_display(sc.show[:, sc.fidx])
-    rec.log("domain/rollouts/paths", rr.LineStrips2D(list(paths), colors=[120, 180, 255, 90],
-                                                    radii=0.2), static=True)
+    rec.log("domain/rollouts/paths", rr.LineStrips2D(list(paths), colors=[120, 170, 240, 110],
+                                                    radii=0.12), static=True)
 
 
 def _log_occupancy(rr: Any, rec: Any, sc: _Scene) -> None:
-    """Static: the empirical occupancy of all rollouts over [0, T] and the controller's rho."""
+    """Static: the empirical occupancy of all rollouts over [0, T] and the controller's rho,
+    each with its colour range clipped at :data:`OCCUPANCY_QUANTILE` of its occupied cells."""
     frame, X = sc.frame, sc.X
     R, K, _ = X.shape
     mass = float(sc.problem.initial.mass)
@@ -174,21 +246,35 @@ def _log_occupancy(rr: Any, rec: Any, sc: _Scene) -> None:
         np.r_[0.5, np.ones(K - 2), 0.5][None] * sc.result.rollouts.control_dt, R,
         axis=0).reshape(-1))
     occ *= mass / (R * cell_area)
-    rec.log("occupancy/empirical", rr.DepthImage(occ.astype(np.float32), colormap="inferno"),
-            static=True)
-    rho_c = _controller_rho(sc.result.policy, sc.lift(frame.cell_centers()))
-    if rho_c is not None:
-        img = rho_c.reshape(frame.pixels, frame.pixels).astype(np.float32)
-        rec.log("occupancy/controller", rr.DepthImage(img, colormap="inferno"), static=True)
+    rec.log("occupancy/empirical", rr.DepthImage(occ.astype(np.float32), colormap="inferno",
+                                                 depth_range=_clipped_range(occ)), static=True)
+    if sc.rho is not None:
+        img = sc.rho.reshape(frame.pixels, frame.pixels).astype(np.float32)
+        rec.log("occupancy/controller", rr.DepthImage(img, colormap="inferno",
+                                                      depth_range=_clipped_range(img)),
+                static=True)
+
+
+def _transported(sc: _Scene) -> np.ndarray:
+    """(F, P, P) density images of the rollouts at each frame (P_t delta_0), histogrammed on
+    cells :data:`TRANSPORT_BLOCK` pixels wide (64 robots on 100 x 100 pixels are single dots)
+    and drawn back on the pixel grid; each integrates to the mass of delta_0."""
+    frame, X = sc.frame, sc.X
+    R = X.shape[0]
+    b = TRANSPORT_BLOCK if frame.pixels % TRANSPORT_BLOCK == 0 else 1
+    coarse = DisplayFrame(frame.lo, frame.hi, frame.pixels // b)
+    scale = float(sc.problem.initial.mass) / (R * float(np.prod(coarse.h)))
+    ones = np.ones((b, b))
+    return np.stack([np.kron(coarse.histogram(X[:, k]), ones) * scale
+                     for k in sc.fidx]).astype(np.float32)
 
 
 def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -> None:
     """Per frame: m(x, t), the closed-loop field, the robots, their trails, P_t delta_0."""
-    problem, frame, X, show, fidx = sc.problem, sc.frame, sc.X, sc.show, sc.fidx
+    problem, frame, show, fidx = sc.problem, sc.frame, sc.show, sc.fidx
     box, t = problem.box, sc.result.rollouts.t
-    R = X.shape[0]
-    mass = float(problem.initial.mass)
-    cell_area = float(np.prod(frame.h))
+    transported = _transported(sc)
+    t_range = _clipped_range(transported)
     B = problem.bases(sc.lift(frame.cell_centers()))  # (P*P, n_terms)
     W = problem.weights(t[fidx])  # (F, n_terms)
     m_frames = (W @ B.T).reshape(len(fidx), frame.pixels, frame.pixels).astype(np.float32)
@@ -210,19 +296,18 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
         Ua = np.asarray(sc.result.policy(Xa_full, float(t[k])), dtype=float)[:, :2]
         tips = frame.to_display(Xa + Ua * spacing / u_max) - origins
         rec.log("domain/vector_field", rr.Arrows2D(vectors=tips, origins=origins,
-                                                   colors=[220, 220, 220, 160], radii=0.15))
+                                                   colors=[255, 255, 255], radii=0.3))
         rec.log("domain/rollouts/robots",
-                rr.Points2D(frame.to_display(show[:, k]), radii=0.8, colors=colors))
+                rr.Points2D(frame.to_display(show[:, k]), radii=1.1, colors=colors))
         k0 = fidx[max(0, j - trail_frames)]
         seg = show[:, k0:k + 1]
         step = max(1, seg.shape[1] // 30)
         seg = np.concatenate([seg[:, ::step], seg[:, -1:]], axis=1) if seg.shape[1] > 1 else (
             np.repeat(seg, 2, axis=1))
         rec.log("domain/rollouts/trails",
-                rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.3))
-        rec.log("occupancy/transported",
-                rr.DepthImage((frame.histogram(X[:, k]) * mass / (R * cell_area)).astype(
-                    np.float32), colormap="inferno"))
+                rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.45))
+        rec.log("occupancy/transported", rr.DepthImage(transported[j], colormap="inferno",
+                                                       depth_range=t_range))
 
 
 def _log_metrics(rr: Any, rec: Any, result: Any) -> None:
@@ -287,9 +372,12 @@ def write_recording(
     X = result.rollouts.X[..., :2]
     R, K, _ = X.shape
     fidx = np.unique(np.round(np.linspace(0, K - 1, min(n_frames, K))).astype(int))
-    scene = _Scene(result, frame, plane_lift(problem), X, X[: min(n_show, R)], fidx)
+    lift = plane_lift(problem)
+    scene = _Scene(result, frame, lift, X, X[: min(n_show, R)], fidx,
+                   _controller_rho(result.policy, lift(frame.cell_centers())))
     rec = rr.RecordingStream(APPLICATION_ID, send_properties=True)
-    rec.save(str(tmp), default_blueprint=_blueprint(rrb))
+    rec.save(str(tmp), default_blueprint=_blueprint(rrb, list(result.series),
+                                                    scene.rho is not None))
     rec.send_recording_name(f"{problem.name}: {type(result.policy).__name__}")
     props = _properties(result, extra_properties)
     props["display_frame"] = {"json": json.dumps(frame.to_dict())}

@@ -20,6 +20,7 @@ import numpy as np
 
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from densnav_data.progress import progress_bar
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from estimation.edmd import GeneratorEDMD, check_samples
 from estimation.episodes import (
@@ -126,7 +127,6 @@ def dask_statistics(
         Fan-in of the reduction tree.
     """
     import dask
-    from tqdm.auto import tqdm
 
     x, u = arrays["x"], arrays["u"]
     ids = arrays.get("episode_ids")
@@ -160,7 +160,7 @@ def dask_statistics(
         for xi, ui, di, ii in zip(xb, ub, db, ib, strict=True)
     ]
     client, own = _client(scheduler)
-    bar = tqdm(total=len(parts), unit="block", desc="fit (dask)", disable=not progress)
+    bar = progress_bar(total=len(parts), unit="block", desc="fit (dask)", enabled=progress)
     try:
         if client is not None:
             from distributed import as_completed

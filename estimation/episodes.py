@@ -12,6 +12,7 @@ import numpy as np
 
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from densnav_data.progress import progress_bar
 
 __all__ = [
     "dataset_chunks",
@@ -156,9 +157,8 @@ def dataset_chunks(
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]]:
     """Non-empty ``(x, u, xdot | None, episode_ids)`` blocks of whole kept episodes, with a tqdm
     bar over the dataset's rows (shared by the estimators' ``fit_dataset``)."""
-    from tqdm.auto import tqdm
-
-    with tqdm(total=int(dataset.n_samples), unit="rows", desc="fit", disable=not progress) as bar:
+    with progress_bar(total=int(dataset.n_samples), unit="rows", desc="fit",
+                      enabled=progress) as bar:
         for chunk in dataset.iter_chunks(rows=rows):
             ids, x, u, xd = select_episodes(keep, chunk.episode_ids, chunk.x, chunk.u, chunk.xdot)
             if len(ids):

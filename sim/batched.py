@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
-from tqdm.auto import tqdm
 
 from densnav_data.errors import DensnavError
+from densnav_data.progress import progress_bar
 from sim.batched_robot import BatchedRobot
 from sim.flow import FlowForcing
 from sim.physics import physics_steps
@@ -146,8 +146,8 @@ def simulate_closed_loop(
     Xk = batch.states()
     X[:, 0] = Xk
     t0 = _time.perf_counter()
-    bar = tqdm(
-        total=n_steps, desc=f"closed loop ({R} robots)", unit="step", disable=not progress,
+    bar = progress_bar(
+        total=n_steps, desc=f"closed loop ({R} robots)", unit="step", enabled=progress,
         leave=False, mininterval=0.5,
     )
     chunk = max(1, n_steps // 200)

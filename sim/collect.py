@@ -30,11 +30,11 @@ from pathlib import Path
 import mujoco
 import mujoco.rollout
 import numpy as np
-from tqdm import tqdm
 
 from densnav_data.dataset import CHUNK_ROWS, DatasetWriter
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from densnav_data.progress import progress_bar
 from densnav_data.provenance import provenance
 from sim.excitation import Excitation, InitialStates, episode_rngs
 from sim.flow import FLOW_CONTROL_SPEC, FlowForcing
@@ -307,7 +307,7 @@ def collect(
     n_trunc = n_drop = 0
     interrupted = False
     done = 0
-    bar = tqdm(total=n_episodes, unit="episode", disable=not progress, desc="collect")
+    bar = progress_bar(total=n_episodes, unit="episode", enabled=progress, desc="collect")
     try:
         with (
             _StopFlag() as stop,

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from densnav.benchmark.backends import evaluate_policy
 from densnav.benchmark.registry import (
@@ -23,6 +22,7 @@ from densnav.benchmark.registry import (
 from densnav.benchmark.table import format_table
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
+from densnav_data.progress import progress_bar
 from synthesis.problem import NavigationProblem
 
 
@@ -109,7 +109,7 @@ def run_suite(
     rows: list[dict[str, Any]] = []
     trajs: dict[tuple[str, str], np.ndarray] = {}
     loaded: dict[str, Any] = {}
-    bar = tqdm(total=len(specs) * len(methods), disable=settings.quiet, desc="bench",
+    bar = progress_bar(total=len(specs) * len(methods), enabled=not settings.quiet, desc="bench",
                unit="run")
     for spec in specs:
         problem = load_problem(spec)
