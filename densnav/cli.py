@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 from densnav import __version__
 from densnav.commands import bench, collect, demo, evaluate, fit, replay, synthesize
+from densnav.commands.options import plain_help
 from densnav_data.errors import DensnavError
 
 COMMANDS = (collect, fit, synthesize, evaluate, replay, demo, bench)
@@ -35,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for command in COMMANDS:
         command.register(sub)
-    return parser
+    return plain_help(parser)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

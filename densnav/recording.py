@@ -25,7 +25,9 @@ other coordinates at the equilibrium for the fields (m, u, rho) and projected fo
 ``/domain/rollouts/trails``    LineStrips2D of each shown rollout's recent path, per frame
 ``/domain/rollouts/paths``     LineStrips2D of the full decimated paths (static)
 ``/domain/center_trajectory``  LineStrips2D of the rollout from the centre of delta_0 (static)
-``/domain/center_start``       Points2D its start, labelled (static)
+``/domain/center_start``       Points2D its start (static)
+``/domain/labels``             Points2D the white labels of the points above, coinciding ones
+                               merged (static)
 ``/occupancy/empirical``       DepthImage: histogram of all rollouts over [0, T] (eq. 9 measure)
 ``/occupancy/transported``     DepthImage: histogram of the rollouts at each frame (P_t delta_0),
                                on cells 4 pixels wide
@@ -33,7 +35,8 @@ other coordinates at the equilibrium for the fields (m, u, rho) and projected fo
 
 The occupancy images' colour range is clipped at the 95th percentile of their occupied cells
 (the cell the robots park in holds nearly all the occupation); the values are unchanged.
-Labels of points that would overlap (a target on the equilibrium) are merged into one.
+The robots at t are drawn with the colour range of each frame. Labels of points that would
+overlap (a target on the equilibrium) are merged into one.
 ``/metrics/series/<name>``     Scalars over sim_time (running objective, fractions, |u|)
 ``/metrics/final/<key>``       Scalars at sim_time = T, equal to metrics.json
 ``/summary``                   TextDocument with the metrics table (static)
@@ -113,17 +116,20 @@ OCCUPANCY_QUANTILE = 0.95
 TRANSPORT_BLOCK = 4
 
 
-def _blueprint(rrb: Any, series: list[str], has_rho: bool) -> Any:
+def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: float) -> Any:
     """The stored layout: the domain on the left; on the right the running objective, the other
     series on their own axis, the occupancy images side by side, the metrics table. The side
     panels start collapsed and the time panel paused (the viewer opens at the first time)."""
     others = [f"/metrics/series/{n}" for n in series if n != OBJECTIVE_SERIES]
     marks = ["/domain/unsafe/**", "/domain/boundary", "/domain/equilibrium",
              "/domain/objective_peaks"]
+    whole = rrb.TimeAxis(view_range=rr.TimeRange(  # the plots show [0, T], not around the cursor
+        start=rr.TimeRangeBoundary.absolute(seconds=0.0),
+        end=rr.TimeRangeBoundary.absolute(seconds=float(horizon))))
     occupancy = [
-        rrb.Spatial2DView(origin="/", name="occupation over [0, T], all rollouts",
+        rrb.Spatial2DView(origin="/", name="occupation over [0, T]",
                           contents=["/occupancy/empirical", *marks]),
-        rrb.Spatial2DView(origin="/", name="rollouts at t (P_t delta_0)",
+        rrb.Spatial2DView(origin="/", name="robots at t (P_t delta_0)",
                           contents=["/occupancy/transported", *marks]),
     ]
     if has_rho:
@@ -136,10 +142,10 @@ def _blueprint(rrb: Any, series: list[str], has_rho: bool) -> Any:
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/metrics/series", name="running objective int m dt",
                                    contents=[f"/metrics/series/{OBJECTIVE_SERIES}"],
-                                   plot_legend=rrb.PlotLegend(visible=False)),
+                                   axis_x=whole, plot_legend=rrb.PlotLegend(visible=False)),
                 rrb.TimeSeriesView(origin="/metrics/series",
                                    name="rate m, |u|, distance to equilibrium, fractions",
-                                   contents=others,
+                                   contents=others, axis_x=whole,
                                    plot_legend=rrb.PlotLegend(corner="RightTop")),
                 rrb.Horizontal(*occupancy),
                 rrb.TextDocumentView(origin="/summary", name="metrics"),
@@ -217,19 +223,21 @@ def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
     points = [("equilibrium", eq), *(("objective peak", p) for p in peaks), *start]
     # a label is about 30 x 4 display units at the default size (100 pixels per axis)
     labels = _labelled(points, np.array([0.3, 0.06]) * frame.pixels)
-    rec.log("domain/equilibrium", rr.Points2D(eq[None], radii=1.5, colors=[255, 255, 255],
-                                               labels=labels[:1]), static=True)
+    keep = [i for i, text in enumerate(labels) if text]
+    rec.log("domain/labels", rr.Points2D(np.array([points[i][1] for i in keep]), radii=0.01,
+                                          colors=[255, 255, 255],
+                                          labels=[labels[i] for i in keep]), static=True)
+    rec.log("domain/equilibrium", rr.Points2D(eq[None], radii=1.5, colors=[255, 255, 255]),
+            static=True)
     if peaks:
-        rec.log("domain/objective_peaks",
-                rr.Points2D(np.array(peaks), radii=1.5, colors=[255, 200, 0],
-                            labels=labels[1:1 + len(peaks)]), static=True)
+        rec.log("domain/objective_peaks", rr.Points2D(np.array(peaks), radii=1.5,
+                                                       colors=[255, 200, 0]), static=True)
     if centre is not None:
         rec.log("domain/center_trajectory",
                 rr.LineStrips2D([frame.to_display(centre[:, :2])], colors=[255, 150, 0],
                                 radii=0.6), static=True)
         rec.log("domain/center_start", rr.Points2D(start[0][1][None], radii=1.2,
-                                                    colors=[255, 150, 0], labels=labels[-1:]),
-                static=True)
+                                                    colors=[255, 150, 0]), static=True)
     paths = frame.to_display(sc.show[:, sc.fidx])
     rec.log("domain/rollouts/paths", rr.LineStrips2D(list(paths), colors=[120, 170, 240, 110],
                                                     radii=0.12), static=True)
@@ -274,7 +282,6 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
     problem, frame, show, fidx = sc.problem, sc.frame, sc.show, sc.fidx
     box, t = problem.box, sc.result.rollouts.t
     transported = _transported(sc)
-    t_range = _clipped_range(transported)
     B = problem.bases(sc.lift(frame.cell_centers()))  # (P*P, n_terms)
     W = problem.weights(t[fidx])  # (F, n_terms)
     m_frames = (W @ B.T).reshape(len(fidx), frame.pixels, frame.pixels).astype(np.float32)
@@ -306,8 +313,9 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
             np.repeat(seg, 2, axis=1))
         rec.log("domain/rollouts/trails",
                 rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.45))
-        rec.log("occupancy/transported", rr.DepthImage(transported[j], colormap="inferno",
-                                                       depth_range=t_range))
+        rec.log("occupancy/transported", rr.DepthImage(  # colour range per frame
+            transported[j], colormap="inferno",
+            depth_range=(0.0, float(max(transported[j].max(), 1e-300)))))
 
 
 def _log_metrics(rr: Any, rec: Any, result: Any) -> None:
@@ -376,8 +384,9 @@ def write_recording(
     scene = _Scene(result, frame, lift, X, X[: min(n_show, R)], fidx,
                    _controller_rho(result.policy, lift(frame.cell_centers())))
     rec = rr.RecordingStream(APPLICATION_ID, send_properties=True)
-    rec.save(str(tmp), default_blueprint=_blueprint(rrb, list(result.series),
-                                                    scene.rho is not None))
+    rec.save(str(tmp), default_blueprint=_blueprint(rr, rrb, list(result.series),
+                                                    scene.rho is not None,
+                                                    float(result.rollouts.t[-1])))
     rec.send_recording_name(f"{problem.name}: {type(result.policy).__name__}")
     props = _properties(result, extra_properties)
     props["display_frame"] = {"json": json.dumps(frame.to_dict())}

@@ -40,6 +40,10 @@ class RecordingContents:
     properties: dict[str, dict[str, Any]]
     entities: dict[str, EntityData]
     views: list[tuple[str, str]] = field(default_factory=list)
+    #: view display name -> the entity queries it shows
+    view_contents: dict[str, list[str]] = field(default_factory=dict)
+    #: the blueprint's panels and viewport (e.g. ``/time_panel``) -> component values
+    blueprint: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def values(self, entity: str, component: str) -> list[Any]:
         """Component values of an entity, in time order."""
@@ -112,7 +116,7 @@ def read_recording(path: str | Path) -> RecordingContents:
             if not recordings:
                 raise DensnavError(f"{path}: rerun file holds no recording")
             chunks = list(reader.stream(store=recordings[0]).to_chunks())
-            views = _blueprint_views(reader, blueprints[0]) if blueprints else []
+            bp_rows = _blueprint_rows(reader, blueprints[0]) if blueprints else {}
     except (RuntimeError, ValueError, OSError) as exc:
         if isinstance(exc, DensnavError):
             raise
@@ -150,23 +154,44 @@ def read_recording(path: str | Path) -> RecordingContents:
     rec0 = recordings[0]
     return RecordingContents(
         path=path, application_id=rec0.application_id, recording_id=rec0.recording_id,
-        n_blueprints=len(blueprints), properties=properties, entities=entities, views=views,
+        n_blueprints=len(blueprints), properties=properties, entities=entities,
+        views=_blueprint_views(bp_rows), view_contents=_view_contents(bp_rows),
+        blueprint={k: v for k, v in bp_rows.items() if not k.startswith(("/view/",
+                                                                          "/container/"))},
     )
 
 
-def _blueprint_views(reader, store) -> list[tuple[str, str]]:
-    """(view class, display name) of every view in a stored blueprint."""
-    views = []
+def _blueprint_rows(reader, store) -> dict[str, dict[str, Any]]:
+    """Every entity of a stored blueprint with its components' last values."""
+    rows: dict[str, dict[str, Any]] = {}
     for chunk in reader.stream(store=store).to_chunks():
         table = chunk.to_record_batch()
-        names = table.schema.names
-        if "ViewBlueprint:class_identifier" not in names:
-            continue
-        kinds = table.column("ViewBlueprint:class_identifier").to_pylist()
-        titles = (table.column("ViewBlueprint:display_name").to_pylist()
-                  if "ViewBlueprint:display_name" in names else [None] * len(kinds))
-        views += [(str(_unwrap(k)), str(_unwrap(t))) for k, t in zip(kinds, titles, strict=True)]
-    return sorted(views)
+        comps = rows.setdefault(chunk.entity_path, {})
+        for n in table.schema.names:
+            if n.startswith("rerun.controls") or n in chunk.timeline_names:
+                continue
+            values = table.column(n).to_pylist()
+            if values:
+                comps[n] = _unwrap(values[-1])
+    return rows
+
+
+def _blueprint_views(rows: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
+    """(view class, display name) of every view in a stored blueprint."""
+    return sorted((str(c["ViewBlueprint:class_identifier"]),
+                   str(c.get("ViewBlueprint:display_name")))
+                  for c in rows.values() if "ViewBlueprint:class_identifier" in c)
+
+
+def _view_contents(rows: dict[str, dict[str, Any]]) -> dict[str, list[str]]:
+    """View display name -> its contents queries."""
+    out = {}
+    for path, comps in rows.items():
+        if "ViewBlueprint:class_identifier" in comps:
+            query = rows.get(f"{path}/ViewContents", {}).get("ViewContents:query", [])
+            out[str(comps.get("ViewBlueprint:display_name"))] = (
+                [query] if isinstance(query, str) else list(query or []))
+    return out
 
 
 def decode_image(value: Any, fmt: Any) -> np.ndarray:

@@ -150,7 +150,8 @@ def synthesize_paper(
         it applies, else one full solve).
     diagnose
         On an infeasible/unbounded program, search for the culprit constraint group (re-solves
-        once per group; default True). False raises at once with the status only.
+        once per group; default True). False raises at once with the status and the command
+        that runs the search.
 
     Returns
     -------
@@ -189,9 +190,13 @@ def synthesize_paper(
         elif diagnose:
             culprit = _diagnose(program, solver, sol.status)
         else:
-            culprit = "not diagnosed (diagnose=False)"
+            culprit = None
+        cause = (f"likely cause: {culprit}" if culprit else
+                 "the constraint responsible was not searched for (the search re-solves the "
+                 "program once per constraint group); `densnav synthesize --method paper` on "
+                 "this problem and model names it")
         raise DensnavError(f"synthesis of {problem.name!r} with {dictionary.spec} / {solver}: "
-                           f"status {sol.status}; likely cause: {culprit}")
+                           f"status {sol.status}; {cause}")
     rho, bar = program.controller_coefficients(sol.z)
     Phi = dictionary.eval(program.grid)
     rho_grid = Phi @ rho

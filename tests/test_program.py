@@ -165,8 +165,10 @@ def test_infeasible_without_diagnosis_reports_the_status_only(monkeypatch):
     d = wide_dict()
     d["unsafe"] = [{"kind": "disk", "center": [0.5, 0.0], "radius": 0.2, "gamma": 1e-4,
                     "name": "wall"}]
-    with pytest.raises(DensnavError, match=r"status infeasible; likely cause: not diagnosed"):
+    with pytest.raises(DensnavError, match=r"status infeasible; the constraint responsible was "
+                       r"not searched for .*`densnav synthesize --method paper`") as err:
         synthesize_paper(NavigationProblem.from_dict(d), single_integrator(), diagnose=False)
+    assert "diagnose=False" not in str(err.value)  # no internal parameter in the message
 
 
 def test_models_and_dictionaries_that_do_not_fit():

@@ -37,7 +37,7 @@ examples:
   densnav fit logs.zarr --dictionary legendre:6 --out model.npz --derivatives backward
   densnav fit big.zarr --dictionary legendre:8 --out model.npz --scheduler tcp://10.0.0.5:8786
   densnav fit datasets/force-robot.zarr --dictionary legendre:3 --out model.npz --bootstrap 200
-  densnav fit positions.zarr --dictionary legendre:3 --out model.npz --derivatives positions \
+  densnav fit positions.zarr --dictionary legendre:3 --out model.npz --derivatives positions \\
       --velocity-bound 1.5
 
 --derivatives: xdot (logged qvel), backward / central (finite differences of x inside
@@ -64,14 +64,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", help="trajectory dataset (zarr store)")
     p.add_argument("--dictionary", default="legendre:8",
                    help="dictionary spec: legendre:DEG (default legendre:8), monomial:DEG, "
-                        "rbf:grid=K,width=W, ortho:<spec>")
+                        "rbf:grid=K,width=W, mrrbf:grid=K,width=W,levels=W1/W2,half=H,"
+                        "peaks=X/Y (multiresolution RBF), ortho:<spec>")
     p.add_argument("--out", required=True, help="operator-model file to write (.npz)")
     p.add_argument("--ridge", type=float, default=0.0, help="ridge on G/N (default 0)")
     p.add_argument("--no-drift", action="store_true",
                    help="known structure: no drift (L_0 = 0), fit input generators only")
     p.add_argument("--derivatives", default="auto",
                    choices=("auto", "xdot", "backward", "forward", "central", "discrete",
-                            "positions"))
+                            "positions"),
+                   help="how x' is obtained: auto (default: logged xdot, else the difference "
+                        "scheme the dataset's sampling calls for), xdot, backward / forward / "
+                        "central differences, discrete (discrete-time EDMD), positions "
+                        "(positions-only log of a mechanical robot); details below")
     p.add_argument("--velocity-bound", type=float, default=None, metavar="V",
                    help="--derivatives positions on a log of positions only: the velocity box "
                         "[-V, V] of the (q, v) fit")

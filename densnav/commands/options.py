@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import re
+
+#: RST inline markup in the module docstrings that double as descriptions: ``literal``,
+#: `text`, :role:`target`
+_RST_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
+_RST_LITERAL = re.compile(r"``([^`]*)``|`([^`]*)`")
 
 
 def add_closed_loop_options(p: argparse.ArgumentParser) -> None:
@@ -19,3 +25,27 @@ def command_parser(subparsers: argparse._SubParsersAction, name: str, help: str,
     """The subcommand's parser, its examples in ``epilog`` printed as written."""
     return subparsers.add_parser(name, help=help, description=description, epilog=epilog,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def plain_text(text: str | None) -> str | None:
+    """``text`` with its RST markup removed (``x`` and `x` -> x, :mod:`a.b` -> a.b): help
+    is read in a terminal, not rendered."""
+    if not text:
+        return text
+    text = _RST_ROLE.sub(lambda m: m.group(1), text)
+    return _RST_LITERAL.sub(lambda m: m.group(1) if m.group(1) is not None else m.group(2), text)
+
+
+def plain_help(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Strip RST markup from the description, epilog and option help of ``parser`` and of
+    every subcommand parser below it (:func:`plain_text`); returns ``parser``."""
+    parser.description = plain_text(parser.description)
+    parser.epilog = plain_text(parser.epilog)
+    for action in parser._actions:
+        action.help = plain_text(action.help) if isinstance(action.help, str) else action.help
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:
+                choice.help = plain_text(choice.help)
+            for sub in set(action.choices.values()):
+                plain_help(sub)
+    return parser

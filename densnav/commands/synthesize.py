@@ -73,7 +73,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         f"{', '.join(PAPER_SOLVERS)} (default: the problem's, else highs)")
     p.add_argument("--dictionary", default=None,
                    help="paper: dictionary spec (default: the problem's [synthesis] dictionary "
-                        "or legendre:8), e.g. legendre:10, rbf:grid=10,width=0.25")
+                        "or legendre:8): legendre:DEG, monomial:DEG, rbf:grid=K,width=W, "
+                        "mrrbf:grid=K,width=W,levels=W1/W2,half=H,peaks=X/Y, ortho:<spec>; "
+                        "e.g. legendre:10, rbf:grid=10,width=0.25")
     p.add_argument("--mode", default="fields", choices=("fields", "projected"),
                    help="how an operator-model file gives the operators (default fields; the "
                         "chain method needs fields)")

@@ -5,10 +5,11 @@ Usage (from the repository root, after ``densnav demo --out runs/shots --rollout
     python docs/screenshots/take.py runs/shots --out docs/screenshots
 
 It serves ``RUN_DIR/recording.rrd`` with the installed rerun-sdk's web viewer on 127.0.0.1
-(``rerun --serve-web``, free ports), opens it in headless Chromium at each time
-(``#when=sim_time@Ts`` on the data address) through the DevTools protocol, waits until two
-frames in a row are identical, and writes ``viewer-t<T>.png`` (reduced to a 256-colour palette
-so each file stays well under 300 KB). Nothing leaves the machine: every server is on loopback.
+(``rerun --serve-web``, free ports), opens it in headless Chromium through the DevTools
+protocol, and for each time types it into the time panel's time field (the served viewer takes
+no time from its address), waits until the page shows the recording and two screenshots in a
+row are identical, and writes ``viewer-t<T>s.png`` (reduced to a 256-colour palette so each
+file stays well under 300 KB). Nothing leaves the machine: every server is on loopback.
 
 Needs ``chromium`` (``apt-get install -y chromium``) and the ``websockets`` package. The
 screenshots and what they show are described in ``docs/recording.md``.
@@ -22,6 +23,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -29,11 +31,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 from websockets.sync.client import connect
 
 from densnav.recording_reader import read_recording
-from densnav.replay import find_recording, plan_viewer, web_viewer_url
+from densnav.replay import find_recording, plan_viewer
 
 CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--use-angle=swiftshader",
                   "--enable-unsafe-swiftshader", "--hide-scrollbars", "--mute-audio",
@@ -101,18 +104,49 @@ def wait_listening(port: int, timeout: float = 60.0) -> None:
     sys.exit(f"take.py: nothing listens on 127.0.0.1:{port} after {timeout:g} s")
 
 
-def settle(tools: DevTools, *, first: float, every: float, timeout: float) -> bytes:
-    """The page's screenshot once two consecutive ones are identical (after ``first`` s)."""
-    time.sleep(first)
-    last = tools.screenshot()
+def click(tools: DevTools, x: float, y: float, count: int = 1) -> None:
+    for kind in ("mousePressed", "mouseReleased"):
+        tools.page("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left",
+                   clickCount=count)
+
+
+def key(tools: DevTools, name: str, code: str, vk: int, modifiers: int = 0) -> None:
+    for kind in ("keyDown", "keyUp"):
+        tools.page("Input.dispatchKeyEvent", type=kind, key=name, code=code,
+                   windowsVirtualKeyCode=vk, modifiers=modifiers)
+
+
+def set_time(tools: DevTools, seconds: float, field: tuple[float, float]) -> None:
+    """Type ``seconds`` into the time panel's time field (at ``field``, window pixels)."""
+    click(tools, *field)
+    time.sleep(0.5)
+    key(tools, "a", "KeyA", 65, modifiers=2)  # Ctrl+A: select the field's text
+    tools.page("Input.insertText", text=f"{seconds:g}s")
+    key(tools, "Enter", "Enter", 13)
+
+
+def shows_recording(png: bytes) -> bool:
+    """Whether the page shows the recording: the domain view's density image (viridis, dark
+    purple to yellow) covers a good part of the window, which rerun's welcome page and an
+    empty layout do not."""
+    img = Image.open(io.BytesIO(png)).convert("RGB").reduce(4)
+    r, g, b = (np.asarray(c, dtype=int) for c in img.split())
+    viridis_low = (r < 90) & (g < 60) & (b > 60) & (b < 140)  # the colormap's dark end
+    return float(viridis_low.mean()) > 0.02
+
+
+def settle(tools: DevTools, *, every: float, timeout: float) -> bytes:
+    """The page's screenshot once it shows the recording and two consecutive screenshots
+    ``every`` seconds apart are identical (the viewer has loaded and drawn everything)."""
     deadline = time.monotonic() + timeout
+    last = b""
     while time.monotonic() < deadline:
         time.sleep(every)
         shot = tools.screenshot()
-        if shot == last:
+        if shot == last and shows_recording(shot):
             return shot
         last = shot
-    return last
+    sys.exit(f"take.py: the viewer did not show the recording within {timeout:g} s")
 
 
 def small_png(data: bytes, path: Path) -> int:
@@ -137,33 +171,43 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated sim times in s (default: start, early, end)")
     ap.add_argument("--width", type=int, default=1500)
     ap.add_argument("--height", type=int, default=860)
-    ap.add_argument("--wait", type=float, default=12.0, help="seconds before the first frame")
+    ap.add_argument("--time-field", default="391,725",
+                    help="window pixel x,y of the time panel's time field (default: where "
+                         "rerun 0.41 draws it in a 1500 x 860 window)")
+    ap.add_argument("--every", type=float, default=5.0,
+                    help="seconds between the screenshots compared (default 5)")
+    ap.add_argument("--timeout", type=float, default=300.0,
+                    help="seconds to wait for the viewer per screenshot (default 300)")
     args = ap.parse_args(argv)
     os.environ.setdefault("CI", "1")  # rerun: no analytics
     rrd = find_recording(args.run)
+    field = tuple(float(v) for v in args.time_field.split(","))
     times = ([float(t) for t in args.times.split(",")] if args.times else default_times(rrd))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     plan = plan_viewer(rrd, web=True)
+    # its own process group: the ``rerun`` script execs a binary that must stop with it
     server = subprocess.Popen(plan.command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              env=dict(os.environ, CI="1"))
+                              env=dict(os.environ, CI="1"), start_new_session=True)
     with tempfile.TemporaryDirectory(prefix="densnav-shots-") as profile:
         browser, ws_url = start_chromium(Path(profile), args.width, args.height)
         try:
-            time.sleep(2.0)
+            wait_listening(plan.data_port)
+            wait_listening(plan.web_port)
             tools = DevTools(ws_url)
             tools.page("Emulation.setDeviceMetricsOverride", width=args.width,
                        height=args.height, deviceScaleFactor=1, mobile=False)
+            tools.page("Page.navigate", url=plan.url)
+            settle(tools, every=args.every, timeout=args.timeout)
             for t in times:
-                url = web_viewer_url(plan.web_port, plan.data_port, when=f"sim_time@{t:g}s")
-                tools.page("Page.navigate", url=url)
-                shot = settle(tools, first=args.wait, every=3.0, timeout=120.0)
+                set_time(tools, t, field)
+                shot = settle(tools, every=args.every, timeout=args.timeout)
                 path = out / f"viewer-t{t:g}s.png"
                 size = small_png(shot, path)
                 print(f"{path}  t = {t:g} s  {size / 1024:.0f} KB")
         finally:
             browser.terminate()
-            server.terminate()
+            os.killpg(server.pid, signal.SIGTERM)
             browser.wait(timeout=30)
             server.wait(timeout=30)
     return 0
