@@ -65,7 +65,7 @@ from densnav_data.errors import DensnavError
 APPLICATION_ID = "densnav"
 TIMELINE = "sim_time"
 
-__all__ = ["APPLICATION_ID", "TIMELINE", "final_scalars", "write_recording"]
+__all__ = ["APPLICATION_ID", "TIMELINE", "final_scalars", "frame_indices", "write_recording"]
 
 
 def _controller_rho(policy, X: np.ndarray) -> np.ndarray | None:
@@ -116,29 +116,34 @@ OCCUPANCY_QUANTILE = 0.95
 TRANSPORT_BLOCK = 4
 
 
-def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: float) -> Any:
+def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: float,
+               pixels: int) -> Any:
     """The stored layout: the domain on the left; on the right the running objective, the other
     series on their own axis, the occupancy images side by side, the metrics table. The side
     panels start collapsed and the time panel paused (the viewer opens at the first time)."""
     others = [f"/metrics/series/{n}" for n in series if n != OBJECTIVE_SERIES]
     marks = ["/domain/unsafe/**", "/domain/boundary", "/domain/equilibrium",
              "/domain/objective_peaks"]
+    pad = 0.02 * pixels  # the same framing at every time, the domain's outline just inside
+    bounds = rrb.VisualBounds2D(x_range=[-pad, pixels + pad], y_range=[-pad, pixels + pad])
     whole = rrb.TimeAxis(view_range=rr.TimeRange(  # the plots show [0, T], not around the cursor
         start=rr.TimeRangeBoundary.absolute(seconds=0.0),
         end=rr.TimeRangeBoundary.absolute(seconds=float(horizon))))
     occupancy = [
         rrb.Spatial2DView(origin="/", name="occupation over [0, T]",
-                          contents=["/occupancy/empirical", *marks]),
+                          contents=["/occupancy/empirical", *marks], visual_bounds=bounds),
         rrb.Spatial2DView(origin="/", name="robots at t (P_t delta_0)",
-                          contents=["/occupancy/transported", *marks]),
+                          contents=["/occupancy/transported", *marks], visual_bounds=bounds),
     ]
     if has_rho:
         occupancy.append(rrb.Spatial2DView(origin="/", name="controller's rho",
-                                           contents=["/occupancy/controller", *marks]))
+                                           contents=["/occupancy/controller", *marks],
+                                           visual_bounds=bounds))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(origin="/domain",
-                              name="domain: m(x,t) (viridis), closed-loop field, rollouts"),
+                              name="domain: m(x,t) (viridis), closed-loop field, rollouts",
+                              visual_bounds=bounds),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/metrics/series", name="running objective int m dt",
                                    contents=[f"/metrics/series/{OBJECTIVE_SERIES}"],
@@ -312,7 +317,7 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
         seg = np.concatenate([seg[:, ::step], seg[:, -1:]], axis=1) if seg.shape[1] > 1 else (
             np.repeat(seg, 2, axis=1))
         rec.log("domain/rollouts/trails",
-                rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.45))
+                rr.LineStrips2D(list(frame.to_display(seg)), colors=colors, radii=0.25))
         rec.log("occupancy/transported", rr.DepthImage(  # colour range per frame
             transported[j], colormap="inferno",
             depth_range=(0.0, float(max(transported[j].max(), 1e-300)))))
@@ -379,14 +384,14 @@ def write_recording(
     frame = DisplayFrame(tuple(box.lo[:2]), tuple(box.hi[:2]), int(pixels))
     X = result.rollouts.X[..., :2]
     R, K, _ = X.shape
-    fidx = np.unique(np.round(np.linspace(0, K - 1, min(n_frames, K))).astype(int))
+    fidx = frame_indices(X, n_frames)
     lift = plane_lift(problem)
     scene = _Scene(result, frame, lift, X, X[: min(n_show, R)], fidx,
                    _controller_rho(result.policy, lift(frame.cell_centers())))
     rec = rr.RecordingStream(APPLICATION_ID, send_properties=True)
     rec.save(str(tmp), default_blueprint=_blueprint(rr, rrb, list(result.series),
                                                     scene.rho is not None,
-                                                    float(result.rollouts.t[-1])))
+                                                    float(result.rollouts.t[-1]), frame.pixels))
     rec.send_recording_name(f"{problem.name}: {type(result.policy).__name__}")
     props = _properties(result, extra_properties)
     props["display_frame"] = {"json": json.dumps(frame.to_dict())}
@@ -400,6 +405,31 @@ def write_recording(
     rec.disconnect()
     os.replace(tmp, path)
     return path
+
+
+def frame_indices(X: np.ndarray, n_frames: int, motion_share: float = 0.75) -> np.ndarray:
+    """Sample indices of the animation frames: every sample when there are at most
+    ``n_frames``, else ``motion_share`` of the frames spread by the robots' mean motion and
+    the rest evenly in time. Robots that park early (most of the horizon is the tail of the
+    discounted objective) then move a little in every frame instead of jumping to the
+    target between the first two.
+
+    Parameters
+    ----------
+    X
+        (R, K, 2) rollouts in the display plane.
+    n_frames
+        The most frames.
+    """
+    K = X.shape[1]
+    if K <= n_frames:
+        return np.arange(K)
+    step = np.linalg.norm(np.diff(X, axis=1), axis=2).mean(axis=0)  # (K - 1,)
+    motion = np.r_[0.0, np.cumsum(step)]
+    motion = motion / motion[-1] if motion[-1] > 0 else np.linspace(0.0, 1.0, K)
+    progress = motion_share * motion + (1.0 - motion_share) * np.linspace(0.0, 1.0, K)
+    idx = np.searchsorted(progress, np.linspace(0.0, 1.0, n_frames), side="left")
+    return np.unique(np.r_[0, np.clip(idx, 0, K - 1), K - 1])
 
 
 def final_scalars(metrics: dict[str, Any]) -> dict[str, float]:

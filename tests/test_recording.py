@@ -91,7 +91,9 @@ def test_blueprint_properties_and_geometry(run):
     _, _, _, rec = run
     assert rec.n_blueprints >= 1
     kinds = [k for k, _ in rec.views]
-    assert kinds.count("2D") == 2 and "TimeSeries" in kinds and "TextDocument" in kinds, rec.views
+    # the domain and two occupancy views (p_control exposes no rho); two plots; the table
+    assert kinds.count("2D") == 3 and kinds.count("TimeSeries") == 2, rec.views
+    assert "TextDocument" in kinds
     for key in ("problem", "controller", "dataset", "evaluation", "display_frame"):
         assert key in rec.properties
     assert rec.properties["problem"]["name"] == "example2-wide"
@@ -160,3 +162,78 @@ def test_force_robot_recording_in_the_position_plane(tmp_path):
     k = int(np.argmin(np.abs(res.rollouts.t - ent.times[-1])))
     assert np.allclose(frame.to_world(last), res.rollouts.X[:, k, :2], atol=1e-5)
     assert (tmp_path / "figure.png").stat().st_size > 10_000
+
+
+def test_viewer_opens_paused_at_the_first_time(run):
+    res, _, _, rec = run
+    panel = rec.blueprint["/time_panel"]
+    assert panel["TimePanelBlueprint:timeline"] == "sim_time"
+    assert panel["TimePanelBlueprint:play_state"] == 1  # rerun's PlayState.Paused
+    for side in ("/blueprint_panel", "/selection_panel"):
+        assert rec.blueprint[side]["PanelBlueprint:state"] == 2  # collapsed
+    first = min(min(e.times) for e in rec.entities.values() if e.times)
+    assert first == pytest.approx(0.0)
+    assert rec.entities["/domain/rollouts/robots"].times[0] == pytest.approx(0.0)
+
+
+def test_running_objective_has_its_own_plot(run):
+    res, _, _, rec = run
+    plots = {name: q for name, q in rec.view_contents.items()
+             if ("TimeSeries", name) in rec.views}
+    alone = [q for q in plots.values() if q == ["/metrics/series/objective_running"]]
+    assert len(alone) == 1, plots
+    others = next(q for q in plots.values() if q != alone[0])
+    assert sorted(others) == sorted(f"/metrics/series/{n}" for n in res.series
+                                    if n != "objective_running")
+    scale = {n: float(np.nanmax(np.abs(v))) for n, v in res.series.items()}
+    assert scale["objective_running"] > 3 * max(scale[q.rsplit("/", 1)[1]] for q in others)
+
+
+def test_occupancy_views_side_by_side_with_visible_colour_ranges(run):
+    _, _, _, rec = run
+    names = {name for kind, name in rec.views if kind == "2D"}
+    emp = next(n for n in names if "/occupancy/empirical" in rec.view_contents[n])
+    trans = next(n for n in names if "/occupancy/transported" in rec.view_contents[n])
+    assert emp != trans  # not stacked in one view
+    ent = rec.entities["/occupancy/empirical"]
+    img = decode_image(ent.components["DepthImage:buffer"][0],
+                       ent.components["DepthImage:format"][0])
+    lo, hi = np.asarray(ent.components["DepthImage:depth_range"][0], dtype=float).reshape(-1)
+    occupied = img[img > 0]
+    assert lo == 0.0 and hi < occupied.max()  # clipped: the parking cell saturates
+    # most occupied cells get at least a fifth of the colour range instead of black
+    assert np.mean(occupied >= 0.2 * hi) > 0.5
+    tr = rec.entities["/occupancy/transported"]
+    first = decode_image(tr.components["DepthImage:buffer"][0],
+                         tr.components["DepthImage:format"][0])
+    rng = np.asarray(tr.components["DepthImage:depth_range"][0], dtype=float).reshape(-1)
+    assert rng[1] == pytest.approx(first.max())  # each frame on its own colour range
+
+
+def test_labels_are_white_and_coinciding_points_share_one(tmp_path):
+    d = NavigationProblem.from_toml(default_problem_path()).to_dict()
+    problem = NavigationProblem.from_dict(d)
+    peak = next(np.asarray(t.basis.center, float) for t in problem.terms
+                if getattr(t.basis, "center", None) is not None)
+    d["equilibrium"] = [float(v) for v in peak]  # the target on the equilibrium
+    problem = NavigationProblem.from_dict(d)
+    res = evaluate(problem, lambda X, t: np.clip(5.0 * (peak - X), -1, 1), n_rollouts=4,
+                   horizon=1.0, control_dt=0.1, progress=False, reference_rollouts=0)
+    rec = read_recording(res.save(tmp_path, figure=False)["recording"])
+    labels = [str(x) for x in rec.values("/domain/labels", "Points2D:labels")[0]]
+    assert "equilibrium = objective peak" in labels
+    assert not any(lab == "equilibrium" for lab in labels)
+    assert "start: centre of delta_0" in labels
+    for ent in ("/domain/equilibrium", "/domain/objective_peaks", "/domain/center_trajectory"):
+        assert "LineStrips2D:labels" not in rec.entities[ent].components
+        assert "Points2D:labels" not in rec.entities[ent].components
+
+
+def test_vector_field_is_opaque_and_thicker_than_the_paths(run):
+    _, _, _, rec = run
+    arrows = rec.entities["/domain/vector_field"].components
+    color = int(np.asarray(arrows["Arrows2D:colors"][0]).reshape(-1)[0])
+    assert color & 0xFF == 0xFF  # RGBA packed: alpha 255
+    paths = rec.entities["/domain/rollouts/paths"].components
+    assert float(np.asarray(arrows["Arrows2D:radii"][0]).reshape(-1)[0]) > float(
+        np.asarray(paths["LineStrips2D:radii"][0]).reshape(-1)[0])

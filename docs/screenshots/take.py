@@ -157,10 +157,13 @@ def small_png(data: bytes, path: Path) -> int:
 
 
 def default_times(rrd: Path) -> list[float]:
-    """Start, an early moment of the transient, and the end of the animation."""
-    rec = read_recording(rrd)
-    times = rec.entities["/domain/rollouts/robots"].times
-    return [times[0], times[min(len(times) - 1, max(1, len(times) // 40))], times[-1]]
+    """The start, the moment the robots have done half of their mean motion (mid-transient),
+    and the end of the animation."""
+    ent = read_recording(rrd).entities["/domain/rollouts/robots"]
+    P = np.stack([np.asarray(p, dtype=float) for p in ent.components["Points2D:positions"]])
+    motion = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=2).mean(axis=1))]
+    mid = int(np.searchsorted(motion, 0.5 * motion[-1])) if motion[-1] > 0 else 1
+    return [round(ent.times[i], 1) for i in (0, mid, -1)]
 
 
 def main(argv: list[str] | None = None) -> int:
