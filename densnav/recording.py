@@ -114,6 +114,9 @@ OBJECTIVE_SERIES = "objective_running"
 OCCUPANCY_QUANTILE = 0.95
 #: the transported histogram P_t delta_0 is drawn on cells this many pixels wide
 TRANSPORT_BLOCK = 4
+#: 2-D draw order (higher on top): the full paths under the trails, robots, the trajectory
+#: from the centre of delta_0 and the labels (rerun's defaults: images -10, lines 20, points 30)
+DRAW_ORDER = {"paths": 10.0, "centre": 35.0, "labels": 40.0}
 
 
 def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: float,
@@ -231,6 +234,7 @@ def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
     keep = [i for i, text in enumerate(labels) if text]
     rec.log("domain/labels", rr.Points2D(np.array([points[i][1] for i in keep]), radii=0.01,
                                           colors=[255, 255, 255],
+                                          draw_order=DRAW_ORDER["labels"],
                                           labels=[labels[i] for i in keep]), static=True)
     rec.log("domain/equilibrium", rr.Points2D(eq[None], radii=1.5, colors=[255, 255, 255]),
             static=True)
@@ -240,12 +244,13 @@ def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
     if centre is not None:
         rec.log("domain/center_trajectory",
                 rr.LineStrips2D([frame.to_display(centre[:, :2])], colors=[255, 150, 0],
-                                radii=0.6), static=True)
+                                radii=0.6, draw_order=DRAW_ORDER["centre"]), static=True)
         rec.log("domain/center_start", rr.Points2D(start[0][1][None], radii=1.2,
                                                     colors=[255, 150, 0]), static=True)
     paths = frame.to_display(sc.show[:, sc.fidx])
     rec.log("domain/rollouts/paths", rr.LineStrips2D(list(paths), colors=[120, 170, 240, 110],
-                                                    radii=0.12), static=True)
+                                                    radii=0.12, draw_order=DRAW_ORDER["paths"]),
+            static=True)
 
 
 def _log_occupancy(rr: Any, rec: Any, sc: _Scene) -> None:
