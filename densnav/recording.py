@@ -119,12 +119,17 @@ TRANSPORT_BLOCK = 4
 DRAW_ORDER = {"paths": 10.0, "centre": 35.0, "labels": 40.0}
 
 
-def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: float,
-               pixels: int) -> Any:
+def _blueprint(rr: Any, rrb: Any, series: dict[str, np.ndarray], has_rho: bool,
+               horizon: float, pixels: int) -> Any:
     """The stored layout: the domain on the left; on the right the running objective, the other
     series on their own axis, the occupancy images side by side, the metrics table. The side
     panels start collapsed and the time panel paused (the viewer opens at the first time)."""
     others = [f"/metrics/series/{n}" for n in series if n != OBJECTIVE_SERIES]
+    values = [np.asarray(v, float) for n, v in series.items() if n != OBJECTIVE_SERIES]
+    finite = np.concatenate([v[np.isfinite(v)] for v in values] or [np.zeros(1)])
+    low, high = min(0.0, float(finite.min(initial=0.0))), float(finite.max(initial=1.0))
+    # twice the data's height: the legend in the top right corner stays above the curves
+    y_axis = rrb.ScalarAxis(range=(low, low + 2.0 * max(high - low, 1e-12)))
     marks = ["/domain/unsafe/**", "/domain/boundary", "/domain/equilibrium",
              "/domain/objective_peaks"]
     pad = 0.02 * pixels  # the same framing at every time, the domain's outline just inside
@@ -153,11 +158,11 @@ def _blueprint(rr: Any, rrb: Any, series: list[str], has_rho: bool, horizon: flo
                                    axis_x=whole, plot_legend=rrb.PlotLegend(visible=False)),
                 rrb.TimeSeriesView(origin="/metrics/series",
                                    name="rate m, |u|, distance to equilibrium, fractions",
-                                   contents=others, axis_x=whole,
+                                   contents=others, axis_x=whole, axis_y=y_axis,
                                    plot_legend=rrb.PlotLegend(corner="RightTop")),
                 rrb.Horizontal(*occupancy),
                 rrb.TextDocumentView(origin="/summary", name="metrics"),
-                row_shares=[1, 1, 1.3, 0.8],
+                row_shares=[0.9, 1.3, 1.3, 0.6],
             ),
             column_shares=[3, 2],
         ),
@@ -394,7 +399,7 @@ def write_recording(
     scene = _Scene(result, frame, lift, X, X[: min(n_show, R)], fidx,
                    _controller_rho(result.policy, lift(frame.cell_centers())))
     rec = rr.RecordingStream(APPLICATION_ID, send_properties=True)
-    rec.save(str(tmp), default_blueprint=_blueprint(rr, rrb, list(result.series),
+    rec.save(str(tmp), default_blueprint=_blueprint(rr, rrb, result.series,
                                                     scene.rho is not None,
                                                     float(result.rollouts.t[-1]), frame.pixels))
     rec.send_recording_name(f"{problem.name}: {type(result.policy).__name__}")

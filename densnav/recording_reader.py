@@ -44,6 +44,8 @@ class RecordingContents:
     view_contents: dict[str, list[str]] = field(default_factory=dict)
     #: the blueprint's panels and viewport (e.g. ``/time_panel``) -> component values
     blueprint: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: every entity of the stored blueprint (views, their axes, containers) -> component values
+    blueprint_rows: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def values(self, entity: str, component: str) -> list[Any]:
         """Component values of an entity, in time order."""
@@ -158,6 +160,7 @@ def read_recording(path: str | Path) -> RecordingContents:
         views=_blueprint_views(bp_rows), view_contents=_view_contents(bp_rows),
         blueprint={k: v for k, v in bp_rows.items() if not k.startswith(("/view/",
                                                                           "/container/"))},
+        blueprint_rows=bp_rows,
     )
 
 

@@ -187,6 +187,15 @@ def test_running_objective_has_its_own_plot(run):
                                     if n != "objective_running")
     scale = {n: float(np.nanmax(np.abs(v))) for n, v in res.series.items()}
     assert scale["objective_running"] > 3 * max(scale[q.rsplit("/", 1)[1]] for q in others)
+    # both plots over [0, T] (not around the cursor), the second with room for its legend
+    axes = [c for path, c in rec.blueprint_rows.items() if path.endswith("/TimeAxis")]
+    assert len(axes) == 2 and all(a["TimeAxis:view_range"]["start"] == 0 and
+                                  a["TimeAxis:view_range"]["end"] == int(res.rollouts.t[-1] * 1e9)
+                                  for a in axes)
+    (y_axis,) = [c for path, c in rec.blueprint_rows.items() if path.endswith("/ScalarAxis")]
+    lo, hi = y_axis["ScalarAxis:range"]
+    top = max(scale[q.rsplit("/", 1)[1]] for q in others)
+    assert lo <= 0 and hi >= 1.9 * top
 
 
 def test_occupancy_views_side_by_side_with_visible_colour_ranges(run):

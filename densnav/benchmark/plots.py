@@ -95,12 +95,14 @@ def plot_problem(result: SuiteResult, problem_name: str, path: Path) -> Path:
     Xg[:, 0], Xg[:, 1] = G1.ravel(), G2.ravel()
     M = np.asarray(problem.objective_density(Xg, 0.0), dtype=float).reshape(G1.shape)
     n = max(len(methods), 1)
-    width = 3.2 * n + 1.2  # inches; a 7 pt monospace character is about 1/16 inch
-    note = "\n".join(textwrap.fill(line, int(15 * width), subsequent_indent="  ")
+    width = 3.2 * n + 1.2  # inches; 12 characters of 7 pt monospace per inch, with margins
+    note = "\n".join(textwrap.fill(line, int(12 * width), subsequent_indent="  ")
                      for line in missing)
     n_lines = note.count("\n") + 2 if missing else 0
-    fig = plt.figure(figsize=(width, 4.0 + 0.5 + 0.14 * n_lines), layout="constrained")
-    grid = fig.add_gridspec(2, n, height_ratios=[4.0, 0.5 + 0.14 * n_lines])
+    ncol = 5 if n > 1 else 2  # legend columns that fit the figure's width
+    foot_h = 0.3 * -(-5 // ncol) + 0.14 * n_lines + 0.15
+    fig = plt.figure(figsize=(width, 4.0 + foot_h), layout="constrained")
+    grid = fig.add_gridspec(2, n, height_ratios=[4.0, foot_h])
     axes = np.array([[fig.add_subplot(grid[0, j]) for j in range(n)]])
     foot = fig.add_subplot(grid[1, :])
     foot.set_axis_off()
@@ -135,7 +137,7 @@ def plot_problem(result: SuiteResult, problem_name: str, path: Path) -> Path:
                         va="center", transform=axes[0, 0].transAxes)
     if im is not None:
         fig.colorbar(im, ax=axes[0].tolist(), label="objective density m(x, 0)", shrink=0.8)
-        foot.legend(handles=_legend_handles(), loc="upper center", ncol=5, fontsize=8,
+        foot.legend(handles=_legend_handles(), loc="upper center", ncol=ncol, fontsize=8,
                     frameon=False)
     if missing:
         foot.text(0.0, 0.0, "without trajectories:\n" + note, fontsize=7, va="bottom",
