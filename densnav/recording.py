@@ -114,9 +114,10 @@ OBJECTIVE_SERIES = "objective_running"
 OCCUPANCY_QUANTILE = 0.95
 #: the transported histogram P_t delta_0 is drawn on cells this many pixels wide
 TRANSPORT_BLOCK = 4
-#: 2-D draw order (higher on top): the full paths under the trails, robots, the trajectory
-#: from the centre of delta_0 and the labels (rerun's defaults: images -10, lines 20, points 30)
-DRAW_ORDER = {"paths": 10.0, "centre": 35.0, "labels": 40.0}
+#: 2-D draw order (higher on top): the full paths under the trails, the markers, the trajectory
+#: from the centre of delta_0, the robots (parked on the target at the end) and the labels
+#: (rerun's defaults: images -10, lines 20, points 30)
+DRAW_ORDER = {"paths": 10.0, "centre": 35.0, "robots": 38.0, "labels": 40.0}
 
 
 def _blueprint(rr: Any, rrb: Any, series: dict[str, np.ndarray], has_rho: bool,
@@ -320,7 +321,8 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
         rec.log("domain/vector_field", rr.Arrows2D(vectors=tips, origins=origins,
                                                    colors=[255, 255, 255], radii=0.3))
         rec.log("domain/rollouts/robots",
-                rr.Points2D(frame.to_display(show[:, k]), radii=1.1, colors=colors))
+                rr.Points2D(frame.to_display(show[:, k]), radii=1.1, colors=colors,
+                            draw_order=DRAW_ORDER["robots"]))
         k0 = fidx[max(0, j - trail_frames)]
         seg = show[:, k0:k + 1]
         step = max(1, seg.shape[1] // 30)

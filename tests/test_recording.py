@@ -246,3 +246,12 @@ def test_vector_field_is_opaque_and_thicker_than_the_paths(run):
     paths = rec.entities["/domain/rollouts/paths"].components
     assert float(np.asarray(arrows["Arrows2D:radii"][0]).reshape(-1)[0]) > float(
         np.asarray(paths["LineStrips2D:radii"][0]).reshape(-1)[0])
+
+    def order(entity: str, kind: str) -> float:
+        return float(np.asarray(rec.values(entity, f"{kind}:draw_order")[0]).reshape(-1)[0])
+
+    # paths at the bottom, the robots over the centre's trajectory, the labels on top
+    assert (order("/domain/rollouts/paths", "LineStrips2D")
+            < order("/domain/center_trajectory", "LineStrips2D")
+            < order("/domain/rollouts/robots", "Points2D")
+            < order("/domain/labels", "Points2D"))
