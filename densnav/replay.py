@@ -7,7 +7,6 @@ reads the file with rerun's chunk reader only.
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import socket
@@ -77,17 +76,6 @@ LOOPBACK = "127.0.0.1"
 DEFAULT_WEB_PORT = 9090
 #: the gRPC data port rerun uses by default (a free one is picked when it is taken)
 DEFAULT_DATA_PORT = 9876
-
-
-def port_number(text: str) -> int:
-    """``--port`` parser: an integer in 1..65535 (argparse prints the message on one line)."""
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number (1-65535)") from None
-    if not 1 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"{port} is not a port number (1-65535)")
-    return port
 
 
 def port_is_free(port: int, host: str = LOOPBACK) -> bool:

@@ -7,8 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.evaluation import evaluate
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import VectorFieldOperators, double_integrator, single_integrator
 from estimation.quadrature import box_quadrature
 from synthesis.chain.build import build_chain
@@ -22,7 +26,8 @@ from synthesis.chain.synthesize import synthesize_chain
 from synthesis.problem import NavigationProblem
 from synthesis.reference import closed_form_single_integrator
 
-SUITE = Path(__file__).resolve().parent.parent / "synthesis" / "problems" / "suite"
+ROOT = Path(__file__).resolve().parent.parent
+SUITE = ROOT / "synthesis" / "problems" / "suite"
 
 
 def suite(name: str) -> NavigationProblem:
@@ -191,3 +196,57 @@ def test_vector_fields_with_nan_are_refused():
     ops = VectorFieldOperators(lambda X: np.full((X.shape[0], 3, 2), np.nan), 2, 2, name="bad")
     with pytest.raises(DensnavError, match="NaN or Inf at the cell faces"):
         synthesize_chain(suite("u-trap"), ops, cells=16)
+
+
+@pytest.mark.parametrize("name", ["u-trap", "example2-wide"])
+def test_data_driven_value_is_within_half_a_percent_of_the_model(name):
+    """The chain on the vector fields fitted from the shipped MuJoCo dataset (legendre:8, drift
+    fitted too) predicts the analytic model's value to 0.5 % (the target; measured 2e-15: the
+    velocity actuator's logged qvel is u to rounding, so the fit recovers x' = u exactly)."""
+    ds = TrajectoryDataset.open(ROOT / "datasets" / "velocity-robot.zarr")
+    est = GeneratorEDMD("legendre:8", fit_drift=True, derivatives="xdot").fit_dataset(ds)
+    fitted = OperatorModel.from_estimator(est).operators("fields")
+    p = suite(name)
+    data = synthesize_chain(p, fitted, cells=64, hold=0.0)
+    model = synthesize_chain(p, single_integrator(2), cells=64, hold=0.0)
+    rel = abs(data.objective_predicted - model.objective_predicted) / model.objective_predicted
+    assert rel <= 5e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["u-trap", "narrow-gap"])
+def test_no_mujoco_rollout_enters_a_hard_set(name):
+    """The held chain feedback in the MuJoCo closed loop (no safety filter) around a U and
+    through a gap: no rollout enters a hard set."""
+    p = suite(name)
+    res = synthesize_chain(p, single_integrator(2), cells=64, hold=0.1)
+    ev = evaluate(p, res.controller, n_rollouts=60, horizon=15.0, control_dt=0.1,
+                  reference_rollouts=0, progress=False)
+    assert ev.metrics["n_rollouts"] == 60
+    assert ev.metrics["unsafe_entry_fraction"] == 0.0
+
+
+@pytest.mark.parametrize("name", ["example2-wide", "u-trap"])
+def test_lookahead_control_is_at_least_as_good_as_every_clear_candidate(name):
+    """The held control chosen in the lookahead zone (the summit landing where it applies,
+    else the candidate search) ends where V is no lower than at the end of any admissible
+    control of a 9 x 9 grid whose chord avoids the hard sets."""
+    p = suite(name)
+    c = synthesize_chain(p, single_integrator(2), cells=64, hold=0.1).controller
+    la = c.lookahead
+    rng = np.random.default_rng(5)
+    X = p.box.sample(rng, 4000)
+    X = X[la.zone[c.grid.cell_of(X)]][:300]
+    u_max = c.u_max_vector
+    chosen = la.controls(X, np.zeros_like(X), u_max)
+    assert np.all(np.abs(chosen) <= u_max + 1e-12)
+    V_chosen = c.grid.interpolate(la.values, np.clip(X + 0.1 * chosen, c.grid.lo, c.grid.hi))
+    levels = np.linspace(-1.0, 1.0, 9)
+    for ux in levels:
+        for uy in levels:
+            u = np.array([ux, uy]) * u_max
+            chords = [X + 0.1 * s * u for s in np.linspace(0.0, 1.0, 21)[1:]]
+            blocked = np.any([la.blocked[c.grid.cell_of(P)] | ~np.all((P >= c.grid.lo)
+                              & (P <= c.grid.hi), axis=1) for P in chords], axis=0)
+            V = c.grid.interpolate(la.values, np.clip(X + 0.1 * u, c.grid.lo, c.grid.hi))
+            assert np.all(V_chosen[~blocked] >= V[~blocked] - 1e-9 * np.abs(V[~blocked]))

@@ -96,7 +96,7 @@ def test_port_is_checked(run_dir, port, capsys):
         main(["replay", str(run_dir), "--web", "--port", port, "--dry-run"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "not a port number (1-65535)" in err and "Traceback" not in err
+    assert "is not a TCP port (1..65535)" in err and "Traceback" not in err
 
 
 def test_port_without_web_is_refused(run_dir, capsys):

@@ -167,7 +167,10 @@ def _box(args: argparse.Namespace, robot):
             f"--box-lo/--box-hi need {robot.n_state} values for robot {robot.name}, got "
             f"{len(lo)} and {len(hi)}"
         )
-    return Box(tuple(lo), tuple(hi))
+    try:
+        return Box(tuple(lo), tuple(hi))
+    except DensnavError as exc:
+        raise DensnavError(f"--box-lo/--box-hi: {exc}") from None
 
 
 def initial_states(spec: str, box: Box) -> InitialStates:
@@ -250,6 +253,15 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  {result.n_truncated} episodes truncated at the box, {result.n_dropped} dropped; "
             f"{result.samples_per_second:,.0f} samples/s"
+        )
+    if result.n_dropped:
+        print(
+            f"densnav collect: warning: {result.n_dropped} of "
+            f"{result.n_dropped + result.n_episodes} episodes were dropped: their first step "
+            f"left the domain box lo={list(box.lo)} "
+            f"hi={list(box.hi)}; widen it with --box-lo/--box-hi (for a full-state robot, the "
+            "velocity bounds too) or start inside it with --initial",
+            file=sys.stderr,
         )
     if result.interrupted:
         print(

@@ -11,15 +11,16 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from densnav import fit_report as fr
-from densnav_data.dataset import TrajectoryDataset
+from densnav_data.atomic import check_output_file
+from densnav_data.dataset import CHUNK_ROWS, TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
+from densnav_data.limits import check_memory
 from estimation import diagnostics as diag
 from estimation.bootstrap import bootstrap_dataset
 from estimation.dictionaries import make_dictionary
@@ -221,14 +222,27 @@ def _comparisons(report: dict[str, Any], est: Any, ds: TrajectoryDataset, fit: t
     report["bootstrap"] = boot.summary(est.fields_) if boot is not None else None
 
 
+def check_fit_memory(dictionary: Any, ds: TrajectoryDataset) -> None:
+    """Refuse a fit whose largest arrays exceed the memory limit (:mod:`densnav_data.limits`):
+    per chunk of rows the dictionary values and derivatives, (rows, D, n + 2), and the Gram
+    and cross-moment matrices of the D (m + 1) regressors, a few copies."""
+    D, n, m = dictionary.n_features, ds.n_state, ds.n_inputs
+    rows = min(ds.n_samples, CHUNK_ROWS)
+    need = 8.0 * (rows * D * (n + 2) * (m + 1) + 4 * (D * (m + 1)) ** 2)
+    check_memory(f"fit with {dictionary.spec} ({D:,} functions) on {ds.n_samples:,} samples",
+                 need, "use a smaller --dictionary")
+
+
 def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     """Run the fit described by ``args``; write the model; return the report."""
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise DensnavError(f"{out}: already exists; pass --overwrite to replace it")
+    out = check_output_file(args.out, args.overwrite)
     t0 = time.perf_counter()
     ds = TrajectoryDataset.open(args.dataset)
     dictionary, box = _dictionary(args, ds)
+    check_fit_memory(dictionary, ds)
+    if ds.n_samples == 0:
+        raise DensnavError(f"{args.dataset}: no samples to fit (0 committed episodes)")
+    outside = warn_outside_box(ds)
     train, held = _split(ds.n_episodes, args.holdout)
     est, mode = _fit(args, ds, dictionary, train)
     fit_seconds = time.perf_counter() - t0
@@ -239,6 +253,7 @@ def fit_report(args: argparse.Namespace) -> dict[str, Any]:
     L = est.generators_
     report: dict[str, Any] = {
         "dataset": str(args.dataset),
+        "samples_outside_box": outside,
         "dictionary": dictionary.spec,
         "D": dictionary.n_features,
         "n_inputs": int(L.shape[0] - 1),
@@ -322,6 +337,21 @@ def _print_report(r: dict[str, Any]) -> None:
           f"{bs['seed']}): {bs['level']:.0%} interval half-width, RMS over the box, per f_j "
           f"[{per}]")
     p(f"  {r['seconds']:.2f} s (fit {r['seconds_fit']:.2f} s)")
+
+
+def warn_outside_box(ds: TrajectoryDataset) -> int:
+    """Warn on stderr when samples lie outside the dataset's domain box (the dictionary is
+    scaled to it: a polynomial grows fast outside); returns their count."""
+    box = ds.box
+    if box is None or ds.n_samples == 0:
+        return 0
+    outside = int((~box.contains(ds.x)).sum())
+    if outside:
+        print(f"densnav fit: warning: {outside:,} of {ds.n_samples:,} samples of {ds.path} lie "
+              f"outside its domain box lo={list(box.lo)} hi={list(box.hi)} (noisy positions "
+              "near the edge do this; a dictionary is scaled to the box): check the attribute "
+              "'domain'", file=sys.stderr)
+    return outside
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,14 +11,13 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from densnav.commands.options import command_parser
+from densnav.commands.options import command_parser, port_number
 from densnav.replay import (
     DEFAULT_WEB_PORT,
     display_problem,
     find_recording,
     launch,
     plan_viewer,
-    port_number,
     summarize,
 )
 from densnav_data.errors import DensnavError

@@ -24,9 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import RegularGridInterpolator
-from scipy.ndimage import maximum_filter
+from scipy.ndimage import distance_transform_cdt, maximum_filter
 
+from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
 
 #: candidate control values per input (a tensor grid over the box)
@@ -66,8 +66,15 @@ class Lookahead:
     hold: float
 
     def __post_init__(self) -> None:
-        self._V = RegularGridInterpolator(self.grid.axes(), self.values.reshape(self.grid.shape),
-                                          method="linear", bounds_error=False, fill_value=None)
+        self._clearance = blocked_clearance(self.grid, self.blocked)
+        self._summit = summit(self.grid, self.values, self.parking)
+        # least-squares inverse of each zone cell's input matrix F (m, n): (F F^T)^+ F
+        F = self.fields[:, 1:, :]
+        self._pinv = np.zeros_like(F)
+        zone = np.flatnonzero(self.zone)
+        if zone.size:
+            Fz = F[zone]
+            self._pinv[zone] = np.linalg.pinv(Fz @ Fz.transpose(0, 2, 1)) @ Fz
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"lookahead_values": self.values, "lookahead_blocked": self.blocked.astype(np.uint8),
@@ -83,15 +90,38 @@ class Lookahead:
                    arrays["lookahead_zone"].astype(bool), arrays["lookahead_fields"],
                    arrays["lookahead_parking"], float(hold))
 
-    def _landing(self, X: np.ndarray, F0: np.ndarray, F: np.ndarray) -> np.ndarray:
-        """(R, P, m) least-squares controls landing on each parking cell from each row."""
-        G = np.einsum("rmn,rkn->rmk", F, F)
-        Ginv = np.linalg.pinv(G)
-        rhs = (self.parking[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
-        return np.einsum("rmk,rkn,rpn->rpm", Ginv, F, rhs)
+    def _landing(self, X: np.ndarray, F0: np.ndarray, cell: np.ndarray,
+                 targets: np.ndarray | None = None) -> np.ndarray:
+        """(R, P, m) least-squares controls landing on each of ``targets`` (P, n; default the
+        parking cells) from each row (in ``cell``)."""
+        targets = self.parking if targets is None else targets
+        pinv = self._pinv[cell]  # (R, m, n)
+        rhs = (targets[None] - X[:, None, :]) / self.hold - F0[:, None, :]  # (R, P, n)
+        return rhs @ pinv.transpose(0, 2, 1)
 
     def controls(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
-        """The lookahead controls (R, m) for the rows of X (all in the zone)."""
+        """The lookahead controls (R, m) for the rows of X (all in the zone).
+
+        Where the parking cell of largest V also holds the supremum of V over the box (the
+        usual case: the best place to rest is the best place), a row that can land on it
+        within u_max along a clear chord has found the argmax without the search."""
+        out = np.empty((X.shape[0], u_max.size))
+        todo = np.arange(X.shape[0])
+        if self._summit is not None:
+            cell = self.grid.cell_of(X)
+            F0, F = self.fields[cell, 0, :], self.fields[cell, 1:, :]
+            u = self._landing(X, F0, cell, self._summit[None, :])[:, 0, :]  # (R, m)
+            D = (F0 + np.einsum("rm,rmn->rn", u, F)) * self.hold
+            lands = np.all(np.abs(X + D - self._summit) <= 1e-9 * self.grid.h, axis=1)
+            ok = lands & np.all(np.abs(u) <= u_max, axis=1) & self._clear(X, D[:, None, :])[:, 0]
+            out[ok] = u[ok]
+            todo = np.flatnonzero(~ok)
+        if todo.size:
+            out[todo] = self._search(X[todo], U_chain[todo], u_max)
+        return out
+
+    def _search(self, X: np.ndarray, U_chain: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+        """The argmax over the candidate controls (see the module docstring)."""
         R, n = X.shape
         m = u_max.size
         cell = self.grid.cell_of(X)
@@ -99,11 +129,12 @@ class Lookahead:
         axes = [np.linspace(-u, u, LEVELS) for u in u_max]
         grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
         cand = np.concatenate([np.broadcast_to(grid_u, (R, *grid_u.shape)), U_chain[:, None, :],
-                               np.clip(self._landing(X, F0, F), -u_max, u_max)], axis=1)
-        D = (F0[:, None, :] + np.einsum("rcm,rmn->rcn", cand, F)) * self.hold  # (R, C, n)
+                               saturate(self._landing(X, F0, cell), u_max)], axis=1)
+        D = (F0[:, None, :] + cand @ F) * self.hold  # (R, C, n)
         end = X[:, None, :] + D
         clear = self._clear(X, D)
-        V = self._V(np.clip(end, self.grid.box.lo_array, self.grid.box.hi_array).reshape(-1, n))
+        V = self.grid.interpolate(self.values, np.clip(end, self.grid.lo,
+                                                      self.grid.hi).reshape(-1, n))
         score = np.where(clear, V.reshape(R, -1), -np.inf)
         best = np.argmax(score, axis=1)
         out = cand[np.arange(R), best]
@@ -112,16 +143,61 @@ class Lookahead:
         return out
 
     def _clear(self, X: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """(R, C): the chord from X along D avoids blocked cells and the outside."""
-        steps = int(np.ceil(np.max(np.abs(D) / (0.5 * self.grid.h), initial=0.0))) + 1
-        lo, hi = self.grid.box.lo_array, self.grid.box.hi_array
-        ok = np.ones(D.shape[:2], dtype=bool)
+        """(R, C): the chord from X along D avoids blocked cells and the outside.
+
+        The box is convex, so a chord from an inside point stays inside iff its end does; a
+        row whose chords all end fewer cells away (per axis) than its cell's clearance to the
+        nearest blocked cell cannot meet one, and only its ends are checked (rows outside the
+        box take the full check)."""
+        lo, hi = self.grid.lo, self.grid.hi
+        ok = _inside(X[:, None, :] + D, lo, hi)
+        reach = np.max(np.ceil(np.max(np.abs(D), axis=1) / self.grid.h), axis=1) + 1  # (R,)
+        near = np.flatnonzero((reach >= self._clearance[self.grid.cell_of(X)])
+                              | ~_inside(X, lo, hi))
+        if near.size == 0:
+            return ok
+        Xn, Dn = X[near], D[near]
+        steps = int(np.ceil(np.max(np.abs(Dn) / (0.5 * self.grid.h), initial=0.0))) + 1
         for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
-            P = X[:, None, :] + s * D
-            inside = np.all((P >= lo) & (P <= hi), axis=2)
-            cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(ok.shape)
-            ok &= inside & ~self.blocked[cells]
+            P = Xn[:, None, :] + s * Dn
+            cells = self.grid.cell_of(P.reshape(-1, X.shape[1])).reshape(Dn.shape[:2])
+            ok[near] &= _inside(P, lo, hi) & ~self.blocked[cells]
         return ok
+
+
+def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``all(lo <= P <= hi)`` over the last axis (one comparison per axis: faster than a
+    reduction over a short axis)."""
+    ok = (P[..., 0] >= lo[0]) & (P[..., 0] <= hi[0])
+    for d in range(1, P.shape[-1]):
+        ok &= (P[..., d] >= lo[d]) & (P[..., d] <= hi[d])
+    return ok
+
+
+def summit(grid: CellGrid, values: np.ndarray, parking: np.ndarray) -> np.ndarray | None:
+    """The centre of the parking cell of largest V if V's supremum over the box is attained
+    there, else None. The multilinear interpolant (extrapolated in the outer half cells) is
+    multilinear on each piece, so its supremum is its largest value on the nodes: the cell
+    centres and the box's faces between them."""
+    if parking.size == 0:
+        return None
+    ext = [np.concatenate([[lo], c, [hi]]) for lo, c, hi
+           in zip(grid.box.lo_array, grid.axes(), grid.box.hi_array, strict=True)]
+    nodes = np.stack(np.meshgrid(*ext, indexing="ij"), axis=-1).reshape(-1, grid.n_dims)
+    sup = max(float(np.max(grid.interpolate(values, part)))
+              for part in np.array_split(nodes, max(1, nodes.shape[0] // 65536)))
+    at = grid.interpolate(values, parking)
+    k = int(np.argmax(at))
+    return parking[k].copy() if at[k] >= sup else None
+
+
+def blocked_clearance(grid: CellGrid, blocked: np.ndarray) -> np.ndarray:
+    """(N,) chessboard distance, in cells, from each cell to the nearest blocked cell (inf
+    where there is none; 0 on blocked cells)."""
+    if not np.any(blocked):
+        return np.full(grid.n_cells, np.inf)
+    free = ~np.asarray(blocked, dtype=bool).reshape(grid.shape)
+    return distance_transform_cdt(free, metric="chessboard").ravel().astype(float)
 
 
 def lookahead_zone(grid: CellGrid, targets: np.ndarray, reach: np.ndarray) -> np.ndarray:
