@@ -274,7 +274,7 @@ def _safety_metrics(problem: NavigationProblem, t: np.ndarray, X: np.ndarray
     W_all = problem.weights(t)
     w0 = W_all[:, 0] / W_all[0, 0] if W_all[0, 0] != 0 else np.ones_like(t)
     for region in problem.unsafe:
-        inside = np.asarray(region.contains(flat)).reshape(R, K)
+        inside = np.asarray(region.contains_at(flat, np.tile(t, R))).reshape(R, K)
         entered = inside.any(axis=1)
         any_entry |= entered
         occ = np.trapezoid(inside.astype(float), t, axis=1)  # time inside, per rollout

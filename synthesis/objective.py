@@ -258,6 +258,12 @@ class Weight:
         """int_0^inf w(t) dt (Abel sense when not decaying): -e F^{-1} s0."""
         return float(-self.e @ np.linalg.lstsq(self.F, self.s0, rcond=None)[0])
 
+    def tail_integral(self, T: float) -> float:
+        """``int_T^inf w(t) dt``: ``-e F^{-1} expm(F T) s0`` (nan when w does not decay)."""
+        if np.max(self.eigenvalues.real) >= 0:
+            return float("nan")
+        return float(-self.e @ np.linalg.solve(self.F, scipy.linalg.expm(self.F * T) @ self.s0))
+
     def tail_abs_bound(self, T: float) -> float:
         """An upper bound on int_T^inf |w(t)| dt (inf if w does not decay)."""
         sigma = self.decay_rate

@@ -5,6 +5,11 @@
 shape of :mod:`densnav_data.geometry` (``contains``, ``depth``, ``distance``...) with its name,
 gamma and margin; it adds ``points(box)`` (extra points inside the region for the pointwise
 constraint) and ``quadrature(box)`` (a rule for int_{X_a cap box}).
+
+A **moving** set (``velocity = [...]``, or ``path = { times = [...], points = [...] }``: the
+shape's centre at those times, linearly interpolated and held before the first and after the
+last) is the shape translated by ``offset(t)``; ``contains_at(X, t)`` tests it at time t. Only
+the clock program (``docs/clock.md``) synthesises for moving sets.
 """
 
 from __future__ import annotations
@@ -23,6 +28,61 @@ REGION_KINDS = ("disk", "box")
 
 
 @dataclass
+class Motion:
+    """Translation of a moving set: ``velocity`` (n,) or a path of waypoints of its centre.
+
+    ``times`` (P,) ascending and ``points`` (P, n) are the centre's path; ``centre`` (n,) is the
+    shape's own centre (the offset is ``path(t) - centre``)."""
+
+    velocity: np.ndarray | None = None
+    times: np.ndarray | None = None
+    points: np.ndarray | None = None
+    centre: np.ndarray | None = None
+
+    def offset(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float).reshape(-1)
+        if self.velocity is not None:
+            return t[:, None] * self.velocity[None, :]
+        assert self.times is not None and self.points is not None and self.centre is not None
+        P = np.stack([np.interp(t, self.times, self.points[:, d])
+                      for d in range(self.points.shape[1])], axis=1)
+        return P - self.centre[None, :]
+
+    def speed(self) -> float:
+        """The largest speed of the set."""
+        if self.velocity is not None:
+            return float(np.linalg.norm(self.velocity))
+        assert self.times is not None and self.points is not None
+        if self.times.size < 2:
+            return 0.0
+        v = np.diff(self.points, axis=0) / np.diff(self.times)[:, None]
+        return float(np.max(np.linalg.norm(v, axis=1)))
+
+
+def parse_motion(d: dict[str, Any], n: int, centre: np.ndarray, where: str) -> Motion | None:
+    """The motion of a set from its ``velocity`` or ``path`` keys (None: a fixed set)."""
+    if "velocity" in d and "path" in d:
+        raise DensnavError(f"{where}: give 'velocity' or 'path', not both")
+    if "velocity" in d:
+        return Motion(velocity=vector(d["velocity"], n, f"{where}.velocity"))
+    if "path" not in d:
+        return None
+    path = d["path"]
+    if not isinstance(path, dict):
+        raise DensnavError(f"{where}.path: expected {{ times = [...], points = [[...], ...] }}")
+    check_keys(path, ("times", "points"), f"{where}.path", ("times", "points"))
+    times = vector(path["times"], None, f"{where}.path.times")
+    if times.size < 1 or np.any(np.diff(times) <= 0):
+        raise DensnavError(f"{where}.path.times: need ascending times, got {times.tolist()}")
+    try:
+        pts = np.asarray(path["points"], dtype=float).reshape(times.size, n)
+    except (TypeError, ValueError) as exc:
+        raise DensnavError(f"{where}.path.points: expected {times.size} points of {n} "
+                           f"coordinates, got {path['points']!r}") from exc
+    return Motion(times=times, points=pts, centre=np.asarray(centre, dtype=float))
+
+
+@dataclass
 class Region:
     """An unsafe set: a ``shape`` with its ``gamma``; ``margin`` grows it for the pointwise
     hard constraint; ``spec`` is the table it was read from."""
@@ -32,6 +92,26 @@ class Region:
     shape: Shape
     margin: float = 0.0
     spec: dict[str, Any] = field(default_factory=dict)
+    motion: Motion | None = None
+
+    @property
+    def moving(self) -> bool:
+        return self.motion is not None
+
+    def offset(self, t: np.ndarray | float) -> np.ndarray:
+        """(len(t), n) translation of the set at times t (zeros for a fixed set)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.motion is None:
+            return np.zeros((t.size, self.shape.n))
+        return self.motion.offset(t)
+
+    def contains_at(self, X: np.ndarray, t: np.ndarray | float) -> np.ndarray:
+        """(N,) rows of X inside the set at time t (a scalar or one time per row)."""
+        X = np.asarray(X, dtype=float)
+        if self.motion is None:
+            return self.shape.contains(X)
+        t = np.broadcast_to(np.asarray(t, dtype=float), (X.shape[0],))
+        return self.shape.contains(X - self.motion.offset(t))
 
     @property
     def kind(self) -> str:
@@ -74,7 +154,7 @@ def parse_region(d: dict[str, Any], box: Box, where: str, index: int) -> Region:
     """Build an unsafe region from its table (gamma >= 0, inside or overlapping the domain)."""
     kind = kind_of(d, REGION_KINDS, where)
     n = box.n
-    common = ("kind", "gamma", "name", "margin")
+    common = ("kind", "gamma", "name", "margin", "velocity", "path")
     name = str(d.get("name", f"unsafe[{index}]"))
     if "gamma" not in d:
         raise DensnavError(f"{where}: missing required key 'gamma' (0 = hard, > 0 = probabilistic)")
@@ -93,4 +173,6 @@ def parse_region(d: dict[str, Any], box: Box, where: str, index: int) -> Region:
     if shape.bounding_box().intersect(box) is None:
         raise DensnavError(
             f"{where}: region {name!r} does not intersect the domain {box.to_dict()}")
-    return Region(name, gamma, shape, margin, dict(d))
+    centre = (np.asarray(shape.center_array) if isinstance(shape, Ball)
+              else 0.5 * (shape.lo_array + shape.hi_array))
+    return Region(name, gamma, shape, margin, dict(d), parse_motion(d, n, centre, where))

@@ -169,6 +169,10 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
     by the distance the state can travel in one period (:func:`speed_bounds` x hold, per axis),
     so that no held control reaches them from an admissible cell."""
     lam, reward = discount_and_reward(problem)
+    for region in problem.unsafe:
+        if getattr(region, "moving", False):
+            raise DensnavError(f"{problem.source}: unsafe set {region.name!r} moves; the "
+                               "stationary chain program needs fixed sets (use method 'clock')")
     u_max = problem.u_max_vector(n_inputs)
     rates = upwind_rates(fields, grid, u_max, n_inputs=n_inputs, face_nodes=face_nodes)
     nodes = cell_nodes(grid.n_dims)

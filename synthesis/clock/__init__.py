@@ -1,0 +1,1 @@
+"""The clock program: the chain occupancy program on (cell, time level), feedback u(x, t)."""

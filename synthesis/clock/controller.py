@@ -1,0 +1,201 @@
+"""The clock program's feedback u(x, t): per-cell controls that change at recorded times.
+
+The controller holds the grid, every cell's control in the first step (``base``), the policy's
+change events (from step ``event_steps[e]`` on, cell ``event_cells[e]`` holds
+``event_controls[e]``), the step ``delta`` and the number of steps, and what follows the
+program's horizon T: the stationary tail's controls (``tail``), or, with a deadline at T, the
+local stabiliser ``u = sat(-gain (x - x_e))`` that keeps the state in the ball. At (x, t) the
+control of a cell is its last event at or before step ``floor(t / delta)``; in the continuum the
+controls are read multilinearly between the cell centres (cells marked ``exact``, those near a
+hard set where one held control could reach it, read their own), and saturated at u_max. The
+artifact kind is ``"clock_chain_controller"``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from densnav_data.artifact import Artifact, read_artifact, write_artifact
+from densnav_data.errors import DensnavError
+from densnav_data.provenance import provenance as make_provenance
+from synthesis.chain.grid import CellGrid
+
+KIND = "clock_chain_controller"
+
+
+class ClockChainController:
+    """Feedback ``u(x, t)`` (see the module docstring).
+
+    Parameters
+    ----------
+    grid
+        The cells.
+    base
+        (N, m) controls in the first step.
+    event_steps, event_cells, event_controls
+        (E,), (E,), (E, m): the policy's changes.
+    delta, n_steps
+        Step length and count: the program covers ``[0, delta n_steps]``.
+    u_max
+        (m,) saturation bound.
+    tail
+        (N, m) controls after the horizon (None with a deadline).
+    deadline
+        ``{"time", "radius", "gain", "equilibrium"}`` or None.
+    exact
+        (N,) cells read piecewise constant.
+    problem, objective_predicted, provenance, info
+        What it was synthesised for and how.
+    """
+
+    def __init__(self, grid: CellGrid, base: np.ndarray, event_steps: np.ndarray,
+                 event_cells: np.ndarray, event_controls: np.ndarray, delta: float,
+                 n_steps: int, u_max: np.ndarray, *, tail: np.ndarray | None = None,
+                 deadline: dict[str, Any] | None = None, exact: np.ndarray | None = None,
+                 problem: dict[str, Any] | None = None,
+                 objective_predicted: float | None = None,
+                 provenance: dict[str, Any] | None = None,
+                 info: dict[str, Any] | None = None) -> None:
+        self.grid = grid
+        self.base = np.asarray(base, dtype=float)
+        if self.base.ndim != 2 or self.base.shape[0] != grid.n_cells:
+            raise DensnavError(f"clock controller: base controls of shape {self.base.shape} do "
+                               f"not fit a grid of {grid.n_cells} cells")
+        self.n_inputs = self.base.shape[1]
+        steps = np.asarray(event_steps, dtype=np.int64)
+        cells = np.asarray(event_cells, dtype=np.int64)
+        self.delta, self.n_steps = float(delta), int(n_steps)
+        keys = cells * (self.n_steps + 1) + steps
+        order = np.argsort(keys, kind="stable")
+        self.event_steps, self.event_cells = steps[order], cells[order]
+        self.event_controls = np.asarray(event_controls, dtype=float).reshape(
+            -1, self.n_inputs)[order]
+        self._keys = keys[order]
+        if deadline is None and tail is None:
+            raise DensnavError("clock controller: needs tail controls or a deadline")
+        self.tail = None if tail is None else np.asarray(tail, dtype=float)
+        self.deadline = None if deadline is None else dict(deadline)
+        self.u_max_vector = np.broadcast_to(np.asarray(u_max, dtype=float).reshape(-1),
+                                            (self.n_inputs,)).copy()
+        self.u_max = (float(self.u_max_vector[0]) if np.all(self.u_max_vector ==
+                                                            self.u_max_vector[0])
+                      else self.u_max_vector)
+        self.exact = (np.zeros(grid.n_cells, dtype=bool) if exact is None
+                      else np.asarray(exact, dtype=bool).reshape(grid.n_cells))
+        self.problem = dict(problem or {})
+        self.objective_predicted = (None if objective_predicted is None
+                                    else float(objective_predicted))
+        self.provenance = dict(provenance or {})
+        self.info = dict(info or {})
+
+    @property
+    def n_dims(self) -> int:
+        return self.grid.n_dims
+
+    @property
+    def horizon(self) -> float:
+        return self.delta * self.n_steps
+
+    def cell_controls(self, cells: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(N, m) control of ``cells`` (N,) at times ``t`` (N,) within the horizon."""
+        k = np.clip(np.floor(t / self.delta + 1e-9).astype(np.int64), 0, self.n_steps - 1)
+        out = self.base[cells].copy()
+        if self._keys.size:
+            pos = np.searchsorted(self._keys, cells * (self.n_steps + 1) + k, side="right") - 1
+            ok = (pos >= 0) & (self.event_cells[np.maximum(pos, 0)] == cells)
+            out[ok] = self.event_controls[pos[ok]]
+        return out
+
+    def _read(self, X: np.ndarray, t: np.ndarray, table: np.ndarray | None) -> np.ndarray:
+        """Controls at the rows of X, multilinear between cell centres (``table`` (N, m) if
+        given, else the clocked controls at t)."""
+        g = self.grid
+
+        def at(cells: np.ndarray, times: np.ndarray) -> np.ndarray:
+            return table[cells] if table is not None else self.cell_controls(cells, times)
+
+        own = g.cell_of(X)
+        s = (X - g.box.lo_array) / g.h - 0.5
+        shape = np.asarray(g.shape)
+        i0 = np.clip(np.floor(s).astype(np.int64), 0, shape - 2)
+        f = np.clip(s - i0, 0.0, 1.0)
+        U = np.zeros((X.shape[0], self.n_inputs))
+        for bits in itertools.product((0, 1), repeat=g.n_dims):
+            b = np.asarray(bits)
+            w = np.prod(np.where(b == 1, f, 1.0 - f), axis=1)
+            cells = np.ravel_multi_index(tuple((i0 + b).T), g.shape)
+            U += w[:, None] * at(cells, t)
+        ex = self.exact[own]
+        if ex.any():
+            U[ex] = at(own[ex], t[ex])
+        return U
+
+    def __call__(self, X: np.ndarray, t: float | np.ndarray | None = None) -> np.ndarray:
+        """u at the rows of X (N, n) at time t (a number or (N,)) -> (N, m)."""
+        X = np.asarray(X, dtype=float)
+        single = X.ndim == 1
+        X = np.atleast_2d(X)
+        if X.shape[1] != self.n_dims:
+            raise DensnavError(f"clock controller: states of shape {X.shape}, expected "
+                               f"(N, {self.n_dims})")
+        if not np.all(np.isfinite(X)):
+            raise DensnavError("clock controller: state holds NaN or Inf")
+        T = np.broadcast_to(np.asarray(0.0 if t is None else t, dtype=float),
+                            (X.shape[0],)).copy()
+        U = np.zeros((X.shape[0], self.n_inputs))
+        inside = T < self.horizon
+        if inside.any():
+            U[inside] = self._read(X[inside], T[inside], None)
+        after = ~inside
+        if after.any():
+            if self.deadline is not None:
+                e = np.asarray(self.deadline["equilibrium"], dtype=float)
+                U[after] = -float(self.deadline["gain"]) * (X[after] - e)[:, :self.n_inputs]
+            else:
+                U[after] = self._read(X[after], T[after], self.tail)
+        U = np.clip(U, -self.u_max_vector, self.u_max_vector)
+        return U[0] if single else U
+
+    # ------------------------------------------------------------------ artifact
+    def save(self, path: str | os.PathLike, overwrite: bool = True) -> Path:
+        """Write the controller artifact (kind ``"clock_chain_controller"``)."""
+        header = {"grid": self.grid.to_dict(), "delta": self.delta, "n_steps": self.n_steps,
+                  "u_max": self.u_max_vector.tolist(), "deadline": self.deadline,
+                  "problem": self.problem, "objective_predicted": self.objective_predicted,
+                  "provenance": self.provenance or make_provenance(), "info": self.info}
+        arrays = {"base": self.base, "event_steps": self.event_steps,
+                  "event_cells": self.event_cells, "event_controls": self.event_controls,
+                  "exact": self.exact.astype(np.uint8)}
+        if self.tail is not None:
+            arrays["tail"] = self.tail
+        return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ClockChainController:
+        return cls.from_artifact(read_artifact(path, KIND))
+
+    @classmethod
+    def from_artifact(cls, art: Artifact) -> ClockChainController:
+        """The controller held by an artifact of kind ``"clock_chain_controller"``."""
+        h = art.header
+        try:
+            tail = art.array("tail") if "tail" in art.arrays else None
+            return cls(CellGrid.from_dict(h["grid"]), art.array("base"),
+                       art.array("event_steps"), art.array("event_cells"),
+                       art.array("event_controls"), float(h["delta"]), int(h["n_steps"]),
+                       np.asarray(h["u_max"], dtype=float), tail=tail,
+                       deadline=h.get("deadline"), exact=art.array("exact"),
+                       problem=h.get("problem"), objective_predicted=h.get("objective_predicted"),
+                       provenance=h.get("provenance"), info=h.get("info"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DensnavError(f"{art.path}: clock controller header is invalid ({exc})") from exc
+
+    def __repr__(self) -> str:
+        return (f"ClockChainController({'x'.join(map(str, self.grid.shape))} cells, "
+                f"{self.n_steps} steps of {self.delta:.4g} s, {self.event_steps.size} events, "
+                f"J_pred={self.objective_predicted})")

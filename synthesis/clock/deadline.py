@@ -1,0 +1,86 @@
+"""Convergence by a deadline: ``[stabilization] kind = "deadline"``, ``time``, ``radius``,
+``fraction`` (default 1.0), optional ``gain`` of the local stabiliser.
+
+The constraint is linear in the occupancy: at time T_c at least ``fraction`` of delta_0's mass
+lies in the ball of radius r around the equilibrium. The clock program imposes it with a
+penalty on the chain's mass outside the ball at T_c (the constraint's Lagrangian; large enough
+that the chain leaves at most ``synthesis.clock.synthesize.DEADLINE_TOL`` outside for a hard
+deadline). After T_c the local stabiliser ``u = sat(-gain (x - x_e))`` keeps the state in the
+ball. A deadline shorter than the minimum travel time from delta_0's support is refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError
+from synthesis.chain.build import speed_bounds
+from synthesis.spec import check_keys, number
+
+DEADLINE_KEYS = ("kind", "time", "radius", "fraction", "gain")
+
+
+@dataclass
+class Deadline:
+    """A convergence deadline (see the module docstring)."""
+
+    time: float
+    radius: float
+    fraction: float
+    gain: float | None
+    equilibrium: np.ndarray
+
+    def cells_inside(self, grid: Any) -> np.ndarray:
+        """(N,) cells lying wholly inside the ball."""
+        c = grid.centres()
+        far = np.linalg.norm(np.abs(c - self.equilibrium) + 0.5 * grid.h, axis=1)
+        return far <= self.radius
+
+    def stabiliser(self, problem: Any, hold: float) -> dict[str, Any]:
+        """The local law after T_c: gain ``1 / (2 hold)`` by default (no overshoot when held)."""
+        gain = self.gain if self.gain is not None else (0.5 / hold if hold > 0 else 2.0)
+        return {"time": self.time, "radius": self.radius, "fraction": self.fraction,
+                "gain": float(gain), "equilibrium": self.equilibrium.tolist()}
+
+
+def parse_deadline(problem: Any) -> Deadline | None:
+    """The problem's deadline, or None when ``[stabilization] kind`` is not ``"deadline"``."""
+    st = dict(problem.stabilization or {})
+    if st.get("kind") != "deadline":
+        return None
+    where = f"{problem.source}: stabilization"
+    check_keys(st, DEADLINE_KEYS, where, ("time", "radius"))
+    fraction = number(st.get("fraction", 1.0), f"{where}.fraction", positive=True)
+    if fraction > 1.0:
+        raise DensnavError(f"{where}.fraction: must be in (0, 1], got {fraction}")
+    if problem.n_positions != problem.n_dims:
+        raise DensnavError(f"{where}: deadlines need a velocity robot (the local stabiliser "
+                           f"is u = -gain (x - x_e)); problem {problem.name!r} is "
+                           f"{problem.robot_kind}")
+    gain = st.get("gain")
+    return Deadline(number(st["time"], f"{where}.time", positive=True),
+                    number(st["radius"], f"{where}.radius", positive=True), fraction,
+                    None if gain is None else number(gain, f"{where}.gain", positive=True),
+                    np.asarray(problem.equilibrium, dtype=float))
+
+
+def minimum_travel_time(problem: Any, chain: Any, fields: Any, deadline: Deadline
+                        ) -> tuple[float, np.ndarray]:
+    """A lower bound on the time the slowest point of delta_0's support needs to reach the
+    ball: per axis the distance to the ball over the largest speed along that axis
+    (:func:`synthesis.chain.build.speed_bounds`), the largest over the axes, over the cells
+    delta_0 charges (their corner nearest the ball); and that cell's centre."""
+    grid = chain.grid
+    v = speed_bounds(fields, grid, chain.rates.u_max)
+    cells = np.flatnonzero(chain.initial > 1e-12 * float(chain.initial.max()))
+    c = grid.centres(cells)
+    gap = np.maximum(np.abs(c - deadline.equilibrium) - 0.5 * grid.h, 0.0)
+    dist = np.maximum(np.linalg.norm(gap, axis=1) - deadline.radius, 0.0)
+    # per axis: the axis' share of the straight path, at that axis' top speed
+    share = gap / np.maximum(np.linalg.norm(gap, axis=1, keepdims=True), 1e-300)
+    t = np.max(share * dist[:, None] / np.maximum(v, 1e-300), axis=1)
+    i = int(np.argmax(t))
+    return float(t[i]), c[i]

@@ -1,0 +1,302 @@
+"""``synthesize_clock``: the time-expanded chain program, a problem in, a feedback u(x, t) out.
+
+Steps (``docs/clock.md``): the static chain of the problem (upwind rates, hard fixed sets
+blocked, held-control admissibility near them), the reward bases' cell averages, the horizon
+T (the deadline's time, else ``[synthesis] horizon``, else ``[evaluation] horizon``), the step
+``delta = T / ceil(T max_rate)``, the tail value at T (the stationary chain of the terms with
+weights ``a exp(-lambda t)``, or, with a deadline, the value of resting at the equilibrium
+minus a penalty outside the ball), the moving sets' cells per level, and one backward sweep
+(:mod:`synthesis.clock.program`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from densnav_data.errors import DensnavError
+from densnav_data.geometry import Ball, Box
+from densnav_data.provenance import provenance
+from synthesis.chain.build import (
+    cell_nodes,
+    hold_action_mask,
+    hold_zone,
+    speed_bounds,
+    touching_cells,
+)
+from synthesis.chain.chain import ControlledChain
+from synthesis.chain.iteration import policy_iteration
+from synthesis.chain.rates import upwind_rates
+from synthesis.chain.synthesize import _fields_of, _grid
+from synthesis.clock.controller import ClockChainController
+from synthesis.clock.deadline import Deadline, minimum_travel_time, parse_deadline
+from synthesis.clock.program import backward_sweep
+
+#: default number of levels (intervals on which the moving sets' cells are frozen)
+DEFAULT_LEVELS = 64
+#: penalty rate on a moving hard set's cells, and at the deadline outside the ball, relative
+#: to the largest objective over the horizon
+PENALTY = 1e4
+#: the chain's mass outside the ball at a hard deadline above which the deadline is infeasible
+DEADLINE_TOL = 1e-6
+
+
+@dataclass
+class ClockResult:
+    """Outcome of :func:`synthesize_clock`."""
+
+    status: str
+    objective_predicted: float
+    controller: ClockChainController
+    solve_seconds: float
+    report: dict[str, Any]
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {"status": self.status, "method": "clock",
+                "objective_predicted": self.objective_predicted,
+                "solve_seconds": round(self.solve_seconds, 4), **self.report,
+                "notes": self.notes}
+
+
+def _tail_terms(problem: Any) -> tuple[float, list[tuple[int, float]], list[int]]:
+    """The common rate of the terms with weights ``a exp(-lambda t)`` (K = 1), those terms
+    with their amplitudes, and the other terms' indices."""
+    exp_terms, others, rate = [], [], None
+    for k, term in enumerate(problem.terms):
+        w = term.weight
+        lam = -float(w.F[0, 0]) if w.order == 1 and getattr(w, "stationary", True) else None
+        if lam is not None and lam > 0 and (rate is None or abs(lam - rate) <= 1e-12 * lam):
+            rate = lam
+            exp_terms.append((k, float(w.e[0] * w.s0[0])))
+        else:
+            others.append(k)
+    return (1.0 if rate is None else rate), exp_terms, others
+
+
+def _static_chain(problem: Any, fields: Any, grid: Any, m: int, hold: float,
+                  reward: np.ndarray, rate: float) -> ControlledChain:
+    """The chain with the fixed hard sets blocked (and held-control masks near them)."""
+    u_max = problem.u_max_vector(m)
+    rates = upwind_rates(fields, grid, u_max, n_inputs=m, face_nodes=2)
+    d = grid.cell_average(problem.initial.pdf, cell_nodes(grid.n_dims)) * grid.cell_volume
+    hard = [r for r in problem.unsafe if not r.moving]
+    if any(float(r.gamma) > 0 for r in problem.unsafe):
+        bad = next(r for r in problem.unsafe if float(r.gamma) > 0)
+        raise DensnavError(f"{problem.source}: unsafe set {bad.name!r} has gamma > 0; the "
+                           "clock program takes hard sets only (gamma = 0)")
+    blocked = np.zeros(grid.n_cells, dtype=bool)
+    blocked_by = []
+    for region in hard:
+        cells = touching_cells(region, grid)
+        blocked |= cells
+        blocked_by.append((str(region.name), cells))
+    A = int(np.prod([inp.n_atoms for inp in rates.inputs]))
+    mask, zone = None, np.zeros(grid.n_cells, dtype=bool)
+    if hold > 0 and hard:
+        zone = hold_zone(hard, grid, hold * speed_bounds(fields, grid, u_max)) & ~blocked
+        mask = np.ones((grid.n_cells, A), dtype=bool)
+        cells = np.flatnonzero(zone)
+        mask[cells] = hold_action_mask(hard, fields, grid, rates, hold, cells)
+    return ControlledChain(rates, rate, reward, d, blocked, [], [], mask, zone, blocked_by)
+
+
+def _moving_cells(problem: Any, grid: Any, t0: float, t1: float, margin: float
+                  ) -> np.ndarray:
+    """(N,) cells that a moving set, grown by ``margin``, touches at some time in [t0, t1]."""
+    out = np.zeros(grid.n_cells, dtype=bool)
+    for region in problem.unsafe:
+        if not region.moving:
+            continue
+        a, b = region.offset(np.array([t0, t1]))
+        mid, half = 0.5 * (a + b), 0.5 * np.abs(b - a)
+        sh = region.shape
+        if isinstance(sh, Ball):
+            shape: Any = Ball(tuple(sh.center_array + mid),
+                              sh.radius + float(np.linalg.norm(half)) + margin)
+        else:
+            shape = Box(tuple(sh.lo_array + mid - half - margin),
+                        tuple(sh.hi_array + mid + half + margin))
+        out |= touching_cells(shape, grid)
+    return out
+
+
+def _horizon(problem: Any, deadline: Deadline | None, horizon: float | None) -> float:
+    if deadline is not None:
+        return deadline.time
+    if horizon is not None:
+        return float(horizon)
+    syn = problem.synthesis or {}
+    return float(syn.get("horizon", (problem.evaluation or {}).get("horizon", 500.0)))
+
+
+def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int] | None = None,
+                     levels: int | None = None, hold: float | None = None,
+                     horizon: float | None = None, substeps: int = 1,
+                     progress: Any = None) -> ClockResult:
+    """Solve ``problem``'s time-expanded chain program and recover the feedback u(x, t).
+
+    Parameters
+    ----------
+    problem
+        A :class:`synthesis.problem.NavigationProblem`: any weights, hard unsafe sets (fixed or
+        moving), optionally ``[stabilization] kind = "deadline"``.
+    operators
+        Anything with ``fields(X) -> (N, m + 1, n)``, ``n_dims`` and ``n_inputs``.
+    cells
+        Cells per axis (default the problem's ``[synthesis] cells``, else the chain's default).
+    levels
+        Intervals on which the moving sets' cells are frozen (default ``[synthesis] levels``,
+        else 64, more when a set moves more than one cell per level).
+    hold
+        The control period (default ``[evaluation] control_dt``, else 0.1 s): moving sets are
+        grown by the distance robot and set cover in one period.
+    horizon
+        End of the time-expanded part (ignored with a deadline: its time).
+    substeps
+        Steps per CFL step (>= 1; more: a finer time discretisation).
+    progress
+        Called with a short message (unused for now but kept for the common interface).
+
+    Length: one linear recipe (chain, horizon, tail, penalties, sweep, report) whose steps
+    share many locals; splitting it would pass them all around.
+    """
+    t_start = time.perf_counter()
+    fields = _fields_of(operators, problem)
+    m = int(operators.n_inputs)
+    grid = _grid(problem, cells)
+    if hold is None:
+        hold = float((problem.evaluation or {}).get("control_dt", 0.1))
+    deadline = parse_deadline(problem)
+    T = _horizon(problem, deadline, horizon)
+    if not T > 0:
+        raise DensnavError(f"{problem.source}: the clock program's horizon must be > 0, got {T}")
+    nodes = cell_nodes(grid.n_dims)
+    B = np.stack([grid.cell_average(term.basis, nodes) for term in problem.terms], axis=1)
+    rate, tail_terms, others = _tail_terms(problem)
+    tail_reward = sum((a * B[:, k] for k, a in tail_terms), np.zeros(grid.n_cells))
+    chain = _static_chain(problem, fields, grid, m, hold, tail_reward, rate)
+    d = chain.initial
+    mass = float(d.sum())
+    K = int(np.ceil(T * chain.rates.max_rate() * max(1, int(substeps))))
+    delta = T / K
+    t_mid = (np.arange(K) + 0.5) * delta
+    W = problem.weights(t_mid)  # (K, terms)
+    bmax = float(np.max(np.abs(B).max(axis=0) @ np.abs(W).max(axis=0).reshape(-1, 1)))
+    scale = PENALTY * max(bmax * T, 1.0)
+    notes: list[str] = []
+    zero = np.argmin(_effort(chain), axis=1)
+    report: dict[str, Any] = {"cells": list(grid.shape), "steps": K, "delta": delta,
+                              "horizon": T}
+    if deadline is not None:
+        t_min, where = minimum_travel_time(problem, chain, fields, deadline)
+        report["minimum_travel_time"] = t_min
+        if deadline.time < t_min:
+            raise DensnavError(
+                f"{problem.source}: [stabilization] time = {deadline.time:g} s is shorter than "
+                f"the minimum travel time {t_min:.4g} s from delta_0's support (at "
+                f"{np.round(where, 3).tolist()}) into the ball of radius {deadline.radius:g}; "
+                "the deadline is infeasible")
+        after = sum(float(problem.terms[k].weight.tail_integral(T)
+                          * problem.terms[k].basis(problem.equilibrium[None])[0])
+                    for k in range(len(problem.terms)))
+        inside = deadline.cells_inside(grid)
+        if not inside.any():
+            raise DensnavError(f"{problem.source}: [stabilization] radius = {deadline.radius:g}"
+                               " holds no whole cell; use more cells or a larger radius")
+        terminal = np.full(grid.n_cells, after)
+        terminal_penalty = np.where(inside, 0.0, scale)
+        terminal_action, tail_controls = zero, None
+    else:
+        terminal_penalty = None
+        if tail_terms:
+            res = policy_iteration(chain)
+            terminal = np.exp(-rate * T) * np.nan_to_num(res.evaluation.V)
+            terminal_action = res.policy.indices()
+            tail_controls = chain.controls(res.policy)
+        else:
+            terminal, terminal_action = np.zeros(grid.n_cells), zero
+            tail_controls = np.zeros((grid.n_cells, m))
+        if others:
+            bound = sum(float(np.abs(B[:, k]).max() * problem.terms[k].weight.tail_abs_bound(T))
+                        for k in others)
+            report["dropped_tail_bound"] = bound * mass
+            notes.append(f"terms {others} are left out after T = {T:g} s (their tail is at "
+                         f"most {bound * mass:.3g})")
+    moving = [r for r in problem.unsafe if r.moving]
+    penalty = None
+    if moving:
+        speed = float(np.linalg.norm(speed_bounds(fields, grid, chain.rates.u_max)))
+        vmax = max(r.motion.speed() for r in moving)
+        L = int(levels or (problem.synthesis or {}).get("levels", DEFAULT_LEVELS))
+        L = max(L, int(np.ceil(T * vmax / float(np.min(grid.h)))))
+        per = int(np.ceil(K / L))
+        margin = hold * (speed + vmax) + 0.5 * float(np.linalg.norm(grid.h))
+        masks = [_moving_cells(problem, grid, lv * per * delta, min(K, (lv + 1) * per) * delta,
+                               margin) for lv in range(int(np.ceil(K / per)))]
+        report |= {"levels": len(masks), "moving_margin": margin}
+
+        def penalty(k: int) -> np.ndarray:
+            return masks[k // per] * scale
+    else:
+        report["levels"] = 1
+
+    def reward(k: int) -> np.ndarray:
+        return B @ W[k]
+
+    sol = backward_sweep(chain, n_steps=K, delta=delta, reward=reward, terminal_value=terminal,
+                         terminal_action=terminal_action, penalty=penalty,
+                         terminal_penalty=terminal_penalty)
+    live = chain.live
+    J = float(d[live] @ (sol.V0 + sol.O0 + sol.P0)[live])
+    if deadline is not None:
+        outside = float(d[live] @ sol.P0[live]) / scale / mass
+        report["chain_outside_fraction"] = outside
+        report["objective_penalised"] = float(d[live] @ sol.V0[live])
+        if outside > max(DEADLINE_TOL, 1.0 - deadline.fraction):
+            raise DensnavError(
+                f"{problem.source}: [stabilization] time = {deadline.time:g} s: the chain "
+                f"leaves {outside:.3g} of delta_0 outside the ball at the deadline; the "
+                "deadline is infeasible on this grid")
+    if moving:
+        report["chain_moving_occupation"] = float(d[live] @ sol.O0[live]) / scale
+    controls = _action_controls(chain)
+    base = controls(np.arange(grid.n_cells), sol.base)
+    events = controls(sol.event_cells, sol.event_actions)
+    report |= {"events": int(sol.event_steps.size), "objective_upper_bound": bmax * T * mass,
+               "n_viable_cells": int(live.sum())}
+    seconds = time.perf_counter() - t_start
+    info = dict(report, solve_seconds=round(seconds, 3),
+                operators=getattr(operators, "name", type(operators).__name__))
+    controller = ClockChainController(
+        grid, base, sol.event_steps, sol.event_cells, events, delta, K,
+        chain.rates.u_max, tail=tail_controls,
+        deadline=None if deadline is None else deadline.stabiliser(problem, hold),
+        exact=chain.hold_zone, problem=problem.to_dict(), objective_predicted=J,
+        provenance=provenance(method="clock", cells=list(grid.shape), steps=K, hold=hold),
+        info=info)
+    return ClockResult("optimal", J, controller, seconds, report, notes)
+
+
+def _effort(chain: ControlledChain) -> np.ndarray:
+    """(N, A) ``sum_j |u_j| / u_max_j``, inadmissible actions at +inf."""
+    total = None
+    for inp, um in zip(chain.rates.inputs, chain.rates.u_max, strict=True):
+        e = np.abs(inp.atoms) / um
+        total = e if total is None else (total[:, :, None] + e[:, None, :]).reshape(
+            e.shape[0], -1)
+    assert total is not None
+    return np.where(chain.allowed, total, np.inf)
+
+
+def _action_controls(chain: ControlledChain) -> Any:
+    """``controls(cells, actions) -> (E, m)``: the atoms of joint actions in cells."""
+    def controls(cells: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        atoms = chain.action_atoms(np.asarray(actions, dtype=np.int64))
+        return np.stack([inp.atoms[cells, k] for inp, k in zip(chain.rates.inputs, atoms,
+                                                                strict=True)], axis=1)
+    return controls
