@@ -74,6 +74,8 @@ METRIC_KEYS: dict[str, str] = {
     "time_to_converge_median": "median over converged rollouts of the time after which they stay "
     "inside the radius (null if none converged)",
     "time_to_converge_mean": "mean of the same (null if none converged)",
+    "deadline_fraction": "with [stabilization] kind = 'deadline': fraction of rollouts inside "
+    "the deadline's ball at its time and at every later sample (null without a deadline)",
     "control_effort": "mean over rollouts of int_0^T ||u||^2 dt",
     "max_abs_u": "max |u_j| over all rollouts, times and inputs (as commanded by the policy)",
     "u_max": "the problem's control bound",
@@ -302,13 +304,21 @@ def _convergence_metrics(problem: NavigationProblem, t: np.ndarray, X: np.ndarra
                          radius: float | None) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
     """Converged fraction and times; and the (R, K) distance and inside-the-ball arrays."""
     eq = np.asarray(problem.equilibrium, dtype=float)
+    st = problem.stabilization or {}
+    deadline = st.get("kind") == "deadline"
     if radius is None:
-        radius = 0.05 * float(np.max(problem.box.widths))
+        radius = (float(st["radius"]) if deadline
+                  else 0.05 * float(np.max(problem.box.widths)))
     dist = np.linalg.norm(X - eq, axis=2)  # (R, K)
     inside_eq = dist <= radius
     t_conv = _first_stay_time(inside_eq, t)
     conv = inside_eq[:, -1]
+    held = None
+    if deadline:
+        after = t >= float(st["time"]) - 1e-9
+        held = float(np.mean(inside_eq[:, after].all(axis=1))) if after.any() else None
     out = {
+        "deadline_fraction": held,
         "convergence_radius": float(radius),
         "converged_fraction": float(np.mean(conv)),
         "time_to_converge_median": float(np.median(t_conv[conv])) if conv.any() else None,

@@ -6,7 +6,11 @@
   :class:`~synthesis.chain.controller.ChainController`;
 * ``"paper"``: the paper's weak-form polynomial / RBF program, Theorem 1 and Proposition 1
   (:func:`synthesis.synthesizer.synthesize_paper`, ``docs/program.md``); its controller is a
-  :class:`~synthesis.controller.DensityController`.
+  :class:`~synthesis.controller.DensityController`;
+* ``"clock"``: the time-expanded chain program, feedback u(x, t), for time-varying weights,
+  moving sets and deadlines (:func:`synthesis.clock.synthesize.synthesize_clock`,
+  ``docs/clock.md``); its controller is a
+  :class:`~synthesis.clock.controller.ClockChainController`.
 
 The method is the argument, else the problem's ``[synthesis] method``, else ``"chain"``.
 Options are passed on to the method's function (its keyword arguments).
@@ -19,19 +23,28 @@ from typing import Any
 
 from densnav_data.errors import DensnavError
 from synthesis.chain.synthesize import synthesize_chain
+from synthesis.clock.synthesize import synthesize_clock
 from synthesis.synthesizer import synthesize_paper
 
 #: method name -> ``synthesize(problem, operators, **options)``
 SYNTHESIS_METHODS: dict[str, Callable[..., Any]] = {
     "chain": synthesize_chain,
     "paper": synthesize_paper,
+    "clock": synthesize_clock,
 }
 DEFAULT_METHOD = "chain"
 
 
+def needs_clock(problem: Any) -> bool:
+    """Whether only the clock program handles ``problem``: a deadline or a moving set."""
+    return ((problem.stabilization or {}).get("kind") == "deadline"
+            or any(getattr(r, "moving", False) for r in problem.unsafe))
+
+
 def method_of(problem: Any, method: str | None = None) -> str:
     """The synthesis method to use: ``method``, else the problem's, else the default."""
-    name = method or (problem.synthesis or {}).get("method") or DEFAULT_METHOD
+    name = method or (problem.synthesis or {}).get("method") or (
+        "clock" if needs_clock(problem) else DEFAULT_METHOD)
     if name not in SYNTHESIS_METHODS:
         raise DensnavError(f"synthesis method {name!r} is not one of {sorted(SYNTHESIS_METHODS)}")
     return str(name)

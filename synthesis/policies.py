@@ -8,8 +8,9 @@ ones. A new controller kind registers with one line::
     register_policy_kind("chain_controller", ChainController.from_artifact)
 
 Registered here: ``"chain_controller"`` (the chain program's feedback,
-:class:`~synthesis.chain.controller.ChainController`), ``"controller"`` (the paper program's,
-:class:`~synthesis.controller.DensityController`) and ``"stabilized_controller"`` (the
+:class:`~synthesis.chain.controller.ChainController`), ``"clock_chain_controller"`` (the clock
+program's u(x, t), :class:`~synthesis.clock.controller.ClockChainController`),
+``"controller"`` (the paper program's, :class:`~synthesis.controller.DensityController`) and ``"stabilized_controller"`` (the
 stabilised policies, whose header's ``policy.kind`` names the class:
 :data:`STABILIZED_POLICIES`).
 """
@@ -26,6 +27,8 @@ from densnav_data.errors import DensnavError
 from synthesis.absorbing import STABILIZED_KIND, StabilizedController
 from synthesis.alternating import PolynomialFeedback
 from synthesis.chain.controller import ChainController
+from synthesis.clock.controller import KIND as CLOCK_KIND
+from synthesis.clock.controller import ClockChainController
 from synthesis.controller import DensityController
 
 PolicyLoader = Callable[[Artifact], Any]
@@ -81,5 +84,6 @@ def _load_stabilized(art: Artifact) -> Any:
 
 
 register_policy_kind("chain_controller", ChainController.from_artifact)
+register_policy_kind(CLOCK_KIND, ClockChainController.from_artifact)
 register_policy_kind("controller", DensityController.from_artifact)
 register_policy_kind(STABILIZED_KIND, _load_stabilized)

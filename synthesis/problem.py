@@ -25,7 +25,7 @@ TOP_KEYS = ("name", "description", "robot", "robot_kind", "equilibrium", "u_max"
             "initial", "objective", "unsafe", "synthesis", "stabilization", "evaluation")
 SYNTHESIS_KEYS = ("method", "cells", "interpolation", "dictionary", "solver", "grid",
                   "boundary_points", "quadrature_nodes", "floor", "ridge", "orthonormalize",
-                  "certificate", "boundary_flux")
+                  "certificate", "boundary_flux", "horizon", "levels")
 EVALUATION_KEYS = ("horizon", "control_dt", "n_rollouts", "seed")
 
 

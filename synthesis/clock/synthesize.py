@@ -267,8 +267,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     controls = _action_controls(chain)
     base = controls(np.arange(grid.n_cells), sol.base)
     events = controls(sol.event_cells, sol.event_actions)
-    report |= {"events": int(sol.event_steps.size), "objective_upper_bound": bmax * T * mass,
-               "n_viable_cells": int(live.sum())}
+    report |= {"events": int(sol.event_steps.size), "n_viable_cells": int(live.sum())}
     seconds = time.perf_counter() - t_start
     info = dict(report, solve_seconds=round(seconds, 3),
                 operators=getattr(operators, "name", type(operators).__name__))

@@ -36,8 +36,11 @@ def weight_of(term: Any) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def hard_regions(problem: Any) -> list[Any]:
+    """The fixed hard sets. Moving sets are left out: the reference is then the optimum
+    without them, an upper bound on what any policy avoiding them achieves."""
     regions = getattr(problem, "unsafe", []) or []
-    return [r for r in regions if float(getattr(r, "gamma", 0.0)) == 0.0]
+    return [r for r in regions if float(getattr(r, "gamma", 0.0)) == 0.0
+            and not getattr(r, "moving", False)]
 
 
 def attribute(obj: Any, *names: str) -> Any:

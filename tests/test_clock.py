@@ -1,0 +1,109 @@
+"""The clock program: time-expanded chain, deadlines, moving sets, the u(x, t) controller."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from densnav.evaluation import evaluate
+from densnav_data.errors import DensnavError
+from synthesis.actuation import analytic_operators
+from synthesis.chain.synthesize import synthesize_chain
+from synthesis.clock.synthesize import synthesize_clock
+from synthesis.methods import method_of
+from synthesis.policies import load_policy
+from synthesis.problem import NavigationProblem
+
+SUITE = Path(__file__).resolve().parent.parent / "synthesis" / "problems" / "suite"
+
+
+def suite(name: str, **changes) -> NavigationProblem:
+    p = NavigationProblem.from_toml(SUITE / f"{name}.toml")
+    if not changes:
+        return p
+    spec = p.to_dict()
+    for key, value in changes.items():
+        spec[key] = value
+    return NavigationProblem.from_dict(spec)
+
+
+def test_time_expanded_value_is_the_stationary_value_as_the_steps_refine():
+    # a stationary problem (one weight exp(-lambda t)): the clock's value at t = 0 with the
+    # stationary tail after T is the stationary chain's value up to the time step's error,
+    # O(lambda delta) relative, which halves with the step
+    p = suite("example2-narrow")
+    ops = analytic_operators(p)
+    stationary = synthesize_chain(p, ops, cells=24, hold=0.0).objective_predicted
+    lam = 0.01
+    errors = []
+    for substeps in (1, 2, 4):
+        res = synthesize_clock(p, ops, cells=24, horizon=20.0, substeps=substeps)
+        errors.append(abs(res.objective_predicted - stationary) / stationary)
+        assert errors[-1] <= lam * res.report["delta"]
+    assert errors[2] < errors[1] < errors[0]
+
+
+def test_deadline_holds_in_the_chain_and_costs_objective():
+    st = {"kind": "deadline", "time": 4.0, "radius": 0.1}
+    p = suite("example2-narrow", stabilization=st)
+    ops = analytic_operators(p)
+    free = synthesize_clock(suite("example2-narrow"), ops, cells=32, horizon=4.0)
+    res = synthesize_clock(p, ops, cells=32)
+    assert method_of(p) == "clock"
+    assert res.report["chain_outside_fraction"] <= 1e-6
+    assert res.objective_predicted < free.objective_predicted
+    # the time it needs: from the far corner of delta_0's support (0.8, 0.8) - h/2 to the ball
+    assert 0.5 < res.report["minimum_travel_time"] < 1.0
+
+
+def test_a_deadline_shorter_than_the_travel_time_is_refused_with_that_time():
+    p = suite("example2-narrow", stabilization={"kind": "deadline", "time": 0.2,
+                                                "radius": 0.1})
+    with pytest.raises(DensnavError, match=r"shorter than the minimum travel time 0\.\d+ s"):
+        synthesize_clock(p, analytic_operators(p), cells=32)
+
+
+def test_moving_region_positions_and_entries_at_time():
+    p = suite("moving-disk")
+    disk = p.unsafe[0]
+    assert disk.moving and disk.motion.speed() == pytest.approx(1.0)
+    X = np.array([[0.0, 0.0], [0.0, 0.6]])
+    assert disk.contains_at(X, 0.6).tolist() == [True, False]
+    assert disk.contains_at(X, 0.0).tolist() == [False, True]
+    spec = p.to_dict()
+    spec["unsafe"] = [dict(spec["unsafe"][0])]
+    del spec["unsafe"][0]["velocity"]
+    spec["unsafe"][0]["path"] = {"times": [0.0, 1.0, 2.0],
+                                 "points": [[0.0, 0.6], [0.0, 0.0], [0.5, 0.0]]}
+    q = NavigationProblem.from_dict(spec)
+    assert np.allclose(q.unsafe[0].offset([0.5, 1.5, 9.0]),
+                       [[0.0, -0.3], [0.25, -0.6], [0.5, -0.6]])
+    with pytest.raises(DensnavError, match="moves; the stationary chain"):
+        synthesize_chain(p, analytic_operators(p), cells=16)
+
+
+@pytest.mark.slow
+def test_moving_hard_set_is_never_entered_in_mujoco(tmp_path):
+    p = suite("moving-disk")
+    res = synthesize_clock(p, analytic_operators(p), cells=32)
+    assert res.report["chain_moving_occupation"] <= 1e-9
+    path = res.controller.save(tmp_path / "clock.npz")
+    ctl = load_policy(path)
+    X = np.array([[-0.5, 0.1], [0.3, -0.2]])
+    for t in (0.0, 0.55, 3.0, 25.0):
+        assert np.array_equal(ctl(X, t), res.controller(X, t))
+    ev = evaluate(p, ctl, n_rollouts=40, horizon=4.0, progress=False, reference_rollouts=0)
+    assert ev.metrics["unsafe_entry_fraction"] == 0.0
+
+
+@pytest.mark.slow
+def test_deadline_holds_in_mujoco_rollouts():
+    st = {"kind": "deadline", "time": 4.0, "radius": 0.1}
+    p = suite("example2-narrow", stabilization=st)
+    res = synthesize_clock(p, analytic_operators(p), cells=32)
+    ev = evaluate(p, res.controller, n_rollouts=100, horizon=6.0, progress=False,
+                  reference_rollouts=0)
+    assert ev.metrics["deadline_fraction"] >= 0.99
+    assert ev.metrics["converged_fraction"] >= 0.99
