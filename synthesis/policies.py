@@ -10,9 +10,9 @@ ones. A new controller kind registers with one line::
 Registered here: ``"chain_controller"`` (the chain program's feedback,
 :class:`~synthesis.chain.controller.ChainController`), ``"clock_chain_controller"`` (the clock
 program's u(x, t), :class:`~synthesis.clock.controller.ClockChainController`),
-``"controller"`` (the paper program's, :class:`~synthesis.controller.DensityController`) and ``"stabilized_controller"`` (the
-stabilised policies, whose header's ``policy.kind`` names the class:
-:data:`STABILIZED_POLICIES`).
+``"controller"`` (the paper program's, :class:`~synthesis.controller.DensityController`)
+and ``"stabilized_controller"`` (the stabilised policies, whose header's ``policy.kind``
+names the class: :data:`STABILIZED_POLICIES`).
 """
 
 from __future__ import annotations

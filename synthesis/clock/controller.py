@@ -7,8 +7,16 @@ program's horizon T: the stationary tail's controls (``tail``), or, with a deadl
 local stabiliser ``u = sat(-gain (x - x_e))`` that keeps the state in the ball. At (x, t) the
 control of a cell is its last event at or before step ``floor(t / delta)``; in the continuum the
 controls are read multilinearly between the cell centres (cells marked ``exact``, those near a
-hard set where one held control could reach it, read their own), and saturated at u_max. The
-artifact kind is ``"clock_chain_controller"``.
+hard set where one held control could reach it, read their own), and saturated at u_max.
+
+**Landing** (single integrators held for ``hold`` > 0 s): where the cell holding x parks (its
+control at t is zero), the controller commands ``(centre - x) / hold``, which puts the held
+robot on the cell's centre in one period. Without it the multilinear reading near a parking
+cell is a proportional law of gain ``u_max / h``, which a held loop overshoots when
+``u_max hold / h > 2``: the robot chatters around the cell with amplitude up to
+``u_max hold`` (measured on Example 2 with a deadline, 64 x 64: 1 % of the objective).
+
+The artifact kind is ``"clock_chain_controller"``.
 """
 
 from __future__ import annotations
@@ -49,6 +57,8 @@ class ClockChainController:
         ``{"time", "radius", "gain", "equilibrium"}`` or None.
     exact
         (N,) cells read piecewise constant.
+    landing
+        The hold of a single integrator's landing on parking cells (0: none).
     problem, objective_predicted, provenance, info
         What it was synthesised for and how.
     """
@@ -57,7 +67,7 @@ class ClockChainController:
                  event_cells: np.ndarray, event_controls: np.ndarray, delta: float,
                  n_steps: int, u_max: np.ndarray, *, tail: np.ndarray | None = None,
                  deadline: dict[str, Any] | None = None, exact: np.ndarray | None = None,
-                 problem: dict[str, Any] | None = None,
+                 landing: float = 0.0, problem: dict[str, Any] | None = None,
                  objective_predicted: float | None = None,
                  provenance: dict[str, Any] | None = None,
                  info: dict[str, Any] | None = None) -> None:
@@ -87,6 +97,7 @@ class ClockChainController:
                       else self.u_max_vector)
         self.exact = (np.zeros(grid.n_cells, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(grid.n_cells))
+        self.landing = float(landing)
         self.problem = dict(problem or {})
         self.objective_predicted = (None if objective_predicted is None
                                     else float(objective_predicted))
@@ -133,6 +144,9 @@ class ClockChainController:
         ex = self.exact[own]
         if ex.any():
             U[ex] = at(own[ex], t[ex])
+        if self.landing > 0:
+            park = np.flatnonzero(np.all(at(own, t) == 0.0, axis=1))
+            U[park] = (g.centres(own[park]) - X[park]) / self.landing
         return U
 
     def __call__(self, X: np.ndarray, t: float | np.ndarray | None = None) -> np.ndarray:
@@ -166,6 +180,7 @@ class ClockChainController:
         """Write the controller artifact (kind ``"clock_chain_controller"``)."""
         header = {"grid": self.grid.to_dict(), "delta": self.delta, "n_steps": self.n_steps,
                   "u_max": self.u_max_vector.tolist(), "deadline": self.deadline,
+                  "landing": self.landing,
                   "problem": self.problem, "objective_predicted": self.objective_predicted,
                   "provenance": self.provenance or make_provenance(), "info": self.info}
         arrays = {"base": self.base, "event_steps": self.event_steps,
@@ -190,6 +205,7 @@ class ClockChainController:
                        art.array("event_controls"), float(h["delta"]), int(h["n_steps"]),
                        np.asarray(h["u_max"], dtype=float), tail=tail,
                        deadline=h.get("deadline"), exact=art.array("exact"),
+                       landing=float(h.get("landing", 0.0)),
                        problem=h.get("problem"), objective_predicted=h.get("objective_predicted"),
                        provenance=h.get("provenance"), info=h.get("info"))
         except (KeyError, TypeError, ValueError) as exc:

@@ -275,7 +275,9 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         grid, base, sol.event_steps, sol.event_cells, events, delta, K,
         chain.rates.u_max, tail=tail_controls,
         deadline=None if deadline is None else deadline.stabiliser(problem, hold),
-        exact=chain.hold_zone, problem=problem.to_dict(), objective_predicted=J,
+        exact=chain.hold_zone,
+        landing=hold if problem.robot_kind.single_integrator and hold > 0 else 0.0,
+        problem=problem.to_dict(), objective_predicted=J,
         provenance=provenance(method="clock", cells=list(grid.shape), steps=K, hold=hold),
         info=info)
     return ClockResult("optimal", J, controller, seconds, report, notes)
