@@ -48,6 +48,16 @@ class Motion:
                       for d in range(self.points.shape[1])], axis=1)
         return P - self.centre[None, :]
 
+    def velocity_at(self, t: float) -> np.ndarray:
+        """(n,) the set's velocity at time t (a path's segment slope; 0 outside its times)."""
+        if self.velocity is not None:
+            return self.velocity.copy()
+        assert self.times is not None and self.points is not None
+        k = int(np.searchsorted(self.times, float(t), side="right")) - 1
+        if k < 0 or k >= self.times.size - 1:
+            return np.zeros(self.points.shape[1])
+        return (self.points[k + 1] - self.points[k]) / (self.times[k + 1] - self.times[k])
+
     def speed(self) -> float:
         """The largest speed of the set."""
         if self.velocity is not None:
@@ -104,6 +114,12 @@ class Region:
         if self.motion is None:
             return np.zeros((t.size, self.shape.n))
         return self.motion.offset(t)
+
+    def velocity_at(self, t: float) -> np.ndarray:
+        """(n,) the set's velocity at time t (zeros for a fixed set)."""
+        if self.motion is None:
+            return np.zeros(self.shape.n)
+        return self.motion.velocity_at(t)
 
     def contains_at(self, X: np.ndarray, t: np.ndarray | float) -> np.ndarray:
         """(N,) rows of X inside the set at time t (a scalar or one time per row)."""

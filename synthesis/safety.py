@@ -15,6 +15,12 @@ it). The filtered input is the Euclidean projection of the nominal one onto
 contains ``u = 0`` whenever ``h >= 0``), computed by Dykstra's alternating projections,
 vectorised over the rows. Where the nominal input already satisfies every condition it is
 returned unchanged, so the filter only acts within ``u_max / alpha + margin`` of an obstacle.
+
+A **moving** set (translated by ``o(t)`` at velocity ``v(t)``, :mod:`synthesis.regions`) has
+``h(x, t) = d(x - o(t)) - margin`` and ``h' = n . (u - v)``: the condition becomes
+``n . u >= n . v - alpha h``, the filter using the set's known velocity. (It may be
+infeasible in the box when the set is faster than the robot; the projection then returns the
+closest point found.)
 """
 
 from __future__ import annotations
@@ -105,6 +111,7 @@ class BarrierFilter:
                                f"{problem.robot_kind.name} robot is not supported")
         hard = [region for region in problem.unsafe if float(region.gamma) == 0.0]
         self.names = [region.name for region in hard]
+        self.regions = hard
         self.obstacles = [region.shape for region in hard]
         self.policy = policy
         self.alpha = float(alpha)
@@ -117,10 +124,12 @@ class BarrierFilter:
         if not self.obstacles:
             return U
         normals, offsets = [], []
-        for obs in self.obstacles:
-            d, g = obs.distance(X)
+        tt = 0.0 if t is None else float(np.max(np.asarray(t, dtype=float)))
+        for region, obs in zip(self.regions, self.obstacles, strict=True):
+            # a moving set: h = d(x - o(t)) - margin, h' = grad d . (u - v(t))
+            d, g = obs.distance(X - region.offset(tt))
             normals.append(g)
-            offsets.append(-self.alpha * (d - self.margin))
+            offsets.append(-self.alpha * (d - self.margin) + g @ region.velocity_at(tt))
         Nrm = np.stack(normals, axis=1)  # (N, K, n)
         off = np.stack(offsets, axis=1)  # (N, K)
         violated = np.any(np.einsum("nkm,nm->nk", Nrm, U) < off - 1e-12, axis=1)

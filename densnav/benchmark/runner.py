@@ -76,9 +76,11 @@ def admissible_states(problem: Any, X: np.ndarray | None, metrics: dict[str, Any
     R, K, n = X.shape
     ok = np.ones(R, dtype=bool)
     flat = X.reshape(-1, n)
+    times = np.tile(np.linspace(0.0, float(metrics.get("horizon") or 0.0), K), R)
     for region in problem.unsafe:
         if float(region.gamma) == 0.0:
-            ok &= ~np.asarray(region.contains(flat[:, :region.shape.n])).reshape(R, K).any(axis=1)
+            inside = region.contains_at(flat[:, :region.shape.n], times)  # moving sets at t
+            ok &= ~np.asarray(inside).reshape(R, K).any(axis=1)
     if not all(u.get("satisfied", True) for u in metrics.get("unsafe") or []
                if float(u["gamma"]) > 0):
         ok[:] = False
