@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
@@ -146,20 +145,10 @@ def _fmt(v: Any) -> str:
 
 
 def weight_tail_integrals(problem: NavigationProblem, T: float) -> np.ndarray:
-    """``int_T^inf w_i(t) dt`` for every objective term (state-space closed form; nan if growing).
-
-    With ``s' = F s``, ``w = e . s``: ``int_T^inf w = -e F^{-1} expm(F T) s0`` when F is Hurwitz.
-    """
-    out = []
-    for term in problem.terms:
-        w = term.weight
-        F, s0, e = np.asarray(w.F), np.asarray(w.s0), np.asarray(w.e)
-        if np.max(np.linalg.eigvals(F).real) >= 0:
-            out.append(np.nan)
-            continue
-        sT = scipy.linalg.expm(F * T) @ s0
-        out.append(float(-e @ np.linalg.solve(F, sT)))
-    return np.asarray(out)
+    """``int_T^inf w_i(t) dt`` for every objective term (nan if a weight does not decay): the
+    weight's ``tail_integral`` (for a linear ODE ``s' = F s``, ``w = e . s``:
+    ``-e F^{-1} expm(F T) s0`` when F is Hurwitz)."""
+    return np.asarray([float(term.weight.tail_integral(T)) for term in problem.terms])
 
 
 def weight_tail_abs_bounds(problem: NavigationProblem, T: float) -> np.ndarray:

@@ -36,9 +36,11 @@ DEFAULT_METHOD = "chain"
 
 
 def needs_clock(problem: Any) -> bool:
-    """Whether only the clock program handles ``problem``: a deadline or a moving set."""
+    """Whether only the clock program handles ``problem``: a deadline, a moving set or a weight
+    given in time (``table``, ``piecewise``)."""
     return ((problem.stabilization or {}).get("kind") == "deadline"
-            or any(getattr(r, "moving", False) for r in problem.unsafe))
+            or any(getattr(r, "moving", False) for r in problem.unsafe)
+            or any(not getattr(t.weight, "stationary", True) for t in problem.terms))
 
 
 def method_of(problem: Any, method: str | None = None) -> str:

@@ -11,6 +11,12 @@ derivatives at 0 (``e F^k s0``) and its values. Kinds: ``exp`` (rate), ``cos`` /
 (omega), ``exp_cos`` / ``exp_sin`` (rate, omega), ``sum`` and ``product`` of weights, and ``ode``
 (companion ``coefficients`` a_0..a_{K-1} with ``initial`` = w(0), .., w^(K-1)(0), or a general
 state ``matrix`` with ``initial`` state; w is the first state).
+
+Two kinds are not linear ODEs and only the clock program (``docs/clock.md``) takes them:
+``table`` (``times``, ``values``: linear interpolation, the first value before the first time;
+after the last time ``values[-1] exp(-rate (t - t_last))`` with ``rate`` >= 0, default 0, which
+needs a last value of 0) and ``piecewise`` (``times`` t_1 < ... < t_{P-1} and ``pieces``, P
+weights of any kind evaluated at the absolute time: piece p on [t_p, t_{p+1})).
 """
 
 from __future__ import annotations
@@ -24,9 +30,12 @@ import scipy.linalg
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Ball, Box, as_rows
 from synthesis.spec import check_keys, kind_of, number, vector
+from synthesis.timeweights import ClockWeight, PiecewiseWeight, TableWeight
 
 BASIS_KINDS = ("gaussian", "polynomial", "disk", "box")
-WEIGHT_KINDS = ("exp", "cos", "sin", "exp_cos", "exp_sin", "sum", "product", "ode")
+WEIGHT_KINDS = ("exp", "cos", "sin", "exp_cos", "exp_sin", "sum", "product", "ode", "table",
+                "piecewise")
+
 
 
 # ----------------------------------------------------------------------------- bases
@@ -295,9 +304,37 @@ def _exp_cos(rate: float, omega: float, amp: float, phase_sin: bool) -> tuple:
     return F, s0, e
 
 
-def parse_weight(d: dict[str, Any], where: str) -> Weight:
+def _parse_clock_weight(kind: str, d: dict[str, Any], where: str) -> ClockWeight:
+    spec = dict(d)
+    if kind == "table":
+        check_keys(d, ("kind", "times", "values", "rate"), where, ("times", "values"))
+        times = vector(d["times"], None, f"{where}.times")
+        if times.size < 1 or np.any(np.diff(times) <= 0) or times[0] < 0:
+            raise DensnavError(f"{where}.times: need ascending times >= 0, got {times.tolist()}")
+        values = vector(d["values"], times.size, f"{where}.values")
+        rate = number(d.get("rate", 0.0), f"{where}.rate", nonnegative=True)
+        if rate == 0 and values[-1] != 0:
+            raise DensnavError(f"{where}: the last value {values[-1]:g} never decays; give "
+                               "'rate' > 0 or end the table at 0")
+        return TableWeight(times, values, rate, spec)
+    check_keys(d, ("kind", "times", "pieces"), where, ("times", "pieces"))
+    times = vector(d["times"], None, f"{where}.times")
+    if times.size < 1 or np.any(np.diff(times) <= 0) or times[0] <= 0:
+        raise DensnavError(f"{where}.times: need ascending breakpoints > 0, got "
+                           f"{times.tolist()}")
+    pieces = d["pieces"]
+    if not isinstance(pieces, list) or len(pieces) != times.size + 1:
+        raise DensnavError(f"{where}.pieces: need {times.size + 1} weights for "
+                           f"{times.size} breakpoints")
+    return PiecewiseWeight(times, [parse_weight(w, f"{where}.pieces[{k}]")
+                                   for k, w in enumerate(pieces)], spec)
+
+
+def parse_weight(d: dict[str, Any], where: str) -> Weight | ClockWeight:
     """Build a weight from its table (see the module docstring for the vocabulary)."""
     kind = kind_of(d, WEIGHT_KINDS, where)
+    if kind in ("table", "piecewise"):
+        return _parse_clock_weight(kind, d, where)
     spec = dict(d)
     if kind == "exp":
         check_keys(d, ("kind", "rate", "amplitude"), where, ("rate",))
@@ -321,6 +358,9 @@ def parse_weight(d: dict[str, Any], where: str) -> Weight:
         if not isinstance(terms, list) or len(terms) < 1:
             raise DensnavError(f"{where}.terms: expected a non-empty list of weights")
         parts = [parse_weight(t, f"{where}.terms[{k}]") for k, t in enumerate(terms)]
+        if any(isinstance(p, ClockWeight) for p in parts):
+            raise DensnavError(f"{where}.terms: table and piecewise weights cannot be summed "
+                               "or multiplied (write them as one table or piecewise weight)")
         if kind == "sum":
             F = scipy.linalg.block_diag(*[p.F for p in parts])
             return Weight(F, np.concatenate([p.s0 for p in parts]),
@@ -363,7 +403,7 @@ class ObjectiveTerm:
     """One term ``w(t) b(x)`` of the objective."""
 
     basis: Basis
-    weight: Weight
+    weight: Weight | ClockWeight
 
     @property
     def order(self) -> int:

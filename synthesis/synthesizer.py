@@ -166,6 +166,15 @@ def synthesize_paper(
     solver = (solver or cfg.get("solver") or "highs").lower()
     if solver not in SOLVERS:
         raise DensnavError(f"solver {solver!r} is not one of {list(SOLVERS)}")
+    for k, term in enumerate(problem.terms):
+        if not getattr(term.weight, "stationary", True):
+            raise DensnavError(f"{problem.source}: objective[{k}] has a "
+                               f"{term.weight.spec.get('kind')} weight; the paper program "
+                               "needs linear-ODE weights (use method 'clock')")
+    for region in problem.unsafe:
+        if getattr(region, "moving", False):
+            raise DensnavError(f"{problem.source}: unsafe set {region.name!r} moves; the paper "
+                               "program needs fixed sets (use method 'clock')")
     dictionary = dictionary if dictionary is not None else cfg.get("dictionary", DEFAULT_DICTIONARY)
     orthonormalize = cfg.get("orthonormalize", True) if orthonormalize is None else orthonormalize
     if isinstance(dictionary, (str, dict)):

@@ -107,3 +107,37 @@ def test_deadline_holds_in_mujoco_rollouts():
                   reference_rollouts=0)
     assert ev.metrics["deadline_fraction"] >= 0.99
     assert ev.metrics["converged_fraction"] >= 0.99
+
+
+def _with_weight(weight: dict) -> NavigationProblem:
+    spec = suite("example2-narrow").to_dict()
+    spec["objective"] = [dict(spec["objective"][0], weight=weight)]
+    return NavigationProblem.from_dict(spec)
+
+
+def test_table_and_piecewise_weights_follow_the_weight_they_sample():
+    exp = {"kind": "exp", "rate": 0.01}
+    ops = analytic_operators(_with_weight(exp))
+    ref = synthesize_clock(_with_weight(exp), ops, cells=16, horizon=10.0).objective_predicted
+    # a piecewise weight made of the same exponential twice is that exponential (same tail)
+    pw = _with_weight({"kind": "piecewise", "times": [4.0], "pieces": [exp, exp]})
+    assert method_of(pw) == "clock"
+    assert synthesize_clock(pw, ops, cells=16, horizon=10.0).objective_predicted == (
+        pytest.approx(ref, rel=1e-12))
+    # a table sampling it every second: linear interpolation of exp(-0.01 t) errs by at most
+    # (0.01 * 1)^2 / 8 relative; after the table, the same exponential (not a tail term, so
+    # the program runs to the horizon where the tail is exp-weighted: use a long horizon)
+    times = np.arange(0.0, 41.0)
+    table = _with_weight({"kind": "table", "times": times.tolist(),
+                          "values": np.exp(-0.01 * times).tolist(), "rate": 0.01})
+    assert table.terms[0].weight.tail_integral(40.0) == pytest.approx(np.exp(-0.4) / 0.01)
+    res = synthesize_clock(table, ops, cells=16, horizon=40.0)
+    full = synthesize_clock(_with_weight(exp), ops, cells=16, horizon=40.0)
+    dropped = res.report["dropped_tail_bound"]
+    assert dropped == pytest.approx(np.exp(-0.4) / 0.01 * float(table.initial.mass), rel=0.05)
+    tail_value = full.objective_predicted - res.objective_predicted
+    assert 0 < tail_value < dropped
+    with pytest.raises(DensnavError, match="never decays"):
+        _with_weight({"kind": "table", "times": [0.0, 1.0], "values": [1.0, 1.0]})
+    with pytest.raises(DensnavError, match="only the clock program"):
+        synthesize_chain(table, ops, cells=16)

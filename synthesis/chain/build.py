@@ -37,6 +37,10 @@ def discount_and_reward(problem: Any) -> tuple[float, Any]:
     rates, amps = [], []
     for k, term in enumerate(problem.terms):
         w = term.weight
+        if not getattr(w, "stationary", True):
+            raise DensnavError(
+                f"{problem.source}: objective[{k}] has a {w.spec.get('kind')} weight; only the "
+                "clock program takes weights given in time (use method 'clock')")
         if w.order != 1:
             raise DensnavError(
                 f"{problem.source}: objective[{k}] has a weight of order K = {w.order}; the "

@@ -35,6 +35,7 @@ from synthesis.chain.synthesize import _fields_of, _grid
 from synthesis.clock.controller import ClockChainController
 from synthesis.clock.deadline import Deadline, minimum_travel_time, parse_deadline
 from synthesis.clock.program import backward_sweep
+from synthesis.timeweights import PiecewiseWeight
 
 #: default number of levels (intervals on which the moving sets' cells are frozen)
 DEFAULT_LEVELS = 64
@@ -63,12 +64,15 @@ class ClockResult:
                 "notes": self.notes}
 
 
-def _tail_terms(problem: Any) -> tuple[float, list[tuple[int, float]], list[int]]:
-    """The common rate of the terms with weights ``a exp(-lambda t)`` (K = 1), those terms
-    with their amplitudes, and the other terms' indices."""
+def _tail_terms(problem: Any, T: float) -> tuple[float, list[tuple[int, float]], list[int]]:
+    """The common rate of the terms whose weights are ``a exp(-lambda t)`` (K = 1) after T (a
+    piecewise weight's last piece counts when it starts by T), those terms with their
+    amplitudes, and the other terms' indices."""
     exp_terms, others, rate = [], [], None
     for k, term in enumerate(problem.terms):
         w = term.weight
+        if isinstance(w, PiecewiseWeight) and float(w.times[-1]) <= T:
+            w = w.pieces[-1]
         lam = -float(w.F[0, 0]) if w.order == 1 and getattr(w, "stationary", True) else None
         if lam is not None and lam > 0 and (rate is None or abs(lam - rate) <= 1e-12 * lam):
             rate = lam
@@ -177,7 +181,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         raise DensnavError(f"{problem.source}: the clock program's horizon must be > 0, got {T}")
     nodes = cell_nodes(grid.n_dims)
     B = np.stack([grid.cell_average(term.basis, nodes) for term in problem.terms], axis=1)
-    rate, tail_terms, others = _tail_terms(problem)
+    rate, tail_terms, others = _tail_terms(problem, T)
     tail_reward = sum((a * B[:, k] for k, a in tail_terms), np.zeros(grid.n_cells))
     chain = _static_chain(problem, fields, grid, m, hold, tail_reward, rate)
     d = chain.initial
