@@ -42,6 +42,8 @@ DEFAULT_LEVELS = 64
 #: penalty rate on a moving hard set's cells, and at the deadline outside the ball, relative
 #: to the largest objective over the horizon
 PENALTY = 1e4
+#: share of the robot's one-period travel added to the moving sets' growth
+MARGIN_ROBOT = 0.0
 #: the chain's mass outside the ball at a hard deadline above which the deadline is infeasible
 DEADLINE_TOL = 1e-6
 
@@ -141,7 +143,7 @@ def _horizon(problem: Any, deadline: Deadline | None, horizon: float | None) -> 
 def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int] | None = None,
                      levels: int | None = None, hold: float | None = None,
                      horizon: float | None = None, substeps: int = 1,
-                     progress: Any = None) -> ClockResult:
+                     moving_margin: float | None = None, progress: Any = None) -> ClockResult:
     """Solve ``problem``'s time-expanded chain program and recover the feedback u(x, t).
 
     Parameters
@@ -163,6 +165,9 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         End of the time-expanded part (ignored with a deadline: its time).
     substeps
         Steps per CFL step (>= 1; more: a finer time discretisation).
+    moving_margin
+        Growth of the moving sets (default: what the set covers in one period, plus
+        :data:`MARGIN_ROBOT` x the robot's, plus half a cell diagonal).
     progress
         Called with a short message (unused for now but kept for the common interface).
 
@@ -239,7 +244,8 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         L = int(levels or (problem.synthesis or {}).get("levels", DEFAULT_LEVELS))
         L = max(L, int(np.ceil(T * vmax / float(np.min(grid.h)))))
         per = int(np.ceil(K / L))
-        margin = hold * (speed + vmax) + 0.5 * float(np.linalg.norm(grid.h))
+        margin = (float(moving_margin) if moving_margin is not None else
+                  hold * (MARGIN_ROBOT * speed + vmax) + 0.5 * float(np.linalg.norm(grid.h)))
         masks = [_moving_cells(problem, grid, lv * per * delta, min(K, (lv + 1) * per) * delta,
                                margin) for lv in range(int(np.ceil(K / per)))]
         report |= {"levels": len(masks), "moving_margin": margin}
