@@ -33,7 +33,7 @@ from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
 from sim.collect import collect as collect_data
 from synthesis.concentration import synthesize_concentrated
-from synthesis.methods import synthesize
+from synthesis.methods import needs_clock, synthesize
 from synthesis.problem import NavigationProblem
 from synthesis.stabilization import stabilize
 from synthesis.synthesizer import synthesize_paper
@@ -51,7 +51,7 @@ def fresh_run_dir(base: str | Path = "runs", prefix: str = "demo") -> Path:
     return path
 
 
-PIPELINE_METHODS = ("chain", "paper", "concentrated")
+PIPELINE_METHODS = ("chain", "clock", "paper", "concentrated")
 
 
 @dataclass
@@ -118,6 +118,9 @@ def _synthesize(prob: NavigationProblem, operators: Any, dictionary: str | None,
         raise DensnavError(f"method {method!r}: expected one of {', '.join(PIPELINE_METHODS)}")
     kind = str(prob.stabilization.get("kind", "none"))
     syn_dict = dictionary or prob.synthesis.get("dictionary")
+    if method == "clock" or (method == "chain" and needs_clock(prob)):
+        log("[3/4] synthesis (clock program: u(x, t))")
+        return synthesize(prob, operators, method="clock"), None, None
     if method == "chain" and kind == "none":
         log(f"[3/4] synthesis (chain program{f', solver {solver}' if solver else ''})")
         return synthesize(prob, operators, method="chain",

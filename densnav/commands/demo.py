@@ -18,6 +18,8 @@ examples:
   densnav demo --out runs/my-demo
   densnav demo --collect             # collect a fresh dataset first
   densnav demo --method paper        # the paper's program exactly as printed (legendre:8)
+  densnav demo --problem synthesis/problems/suite/example2-wide-deadline.toml
+                                     # converge by 450 s: the clock program, u(x, t)
   densnav replay runs/my-demo        # open the recording afterwards
 """
 
@@ -35,7 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="collect a fresh dataset into the run folder instead")
     p.add_argument("--method", choices=PIPELINE_METHODS, default="chain",
                    help="chain (default): the exact occupancy program on a Markov-chain "
-                        "discretisation; paper: the paper's program as printed (legendre:8); "
+                        "discretisation (the clock program, u(x, t), for a deadline, moving "
+                        "sets or weights given in time); clock: that program on any problem; "
+                        "paper: the paper's program as printed (legendre:8); "
                         "concentrated: the paper's program on RBFs refined on the objective's "
                         "peak")
     add_closed_loop_options(p)
