@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.cli import main
 from densnav.evaluation import evaluate
 from densnav_data.errors import DensnavError
 from synthesis.actuation import analytic_operators
@@ -141,3 +142,14 @@ def test_table_and_piecewise_weights_follow_the_weight_they_sample():
         _with_weight({"kind": "table", "times": [0.0, 1.0], "values": [1.0, 1.0]})
     with pytest.raises(DensnavError, match="only the clock program"):
         synthesize_chain(table, ops, cells=16)
+
+
+def test_cli_synthesizes_a_moving_set_problem_with_the_clock(tmp_path, capsys):
+    out = tmp_path / "clock.npz"
+    assert main(["synthesize", "--problem", str(SUITE / "moving-disk.toml"), "--model",
+                 "analytic:single-integrator", "--cells", "16", "--out", str(out),
+                 "--json"]) == 0
+    assert '"method": "clock"' in capsys.readouterr().out
+    ctl = load_policy(out)
+    assert ctl.deadline is None and ctl.tail is not None
+    assert ctl(np.array([[-0.6, 0.0]]), 30.0).shape == (1, 2)

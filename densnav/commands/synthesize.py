@@ -88,18 +88,22 @@ def method_options(args: argparse.Namespace, method: str) -> dict[str, Any]:
     belong to the method."""
     chain_only = {"cells": args.cells, "interpolation": args.interpolation, "hold": args.hold}
     paper_only = {"dictionary": args.dictionary}
-    mine, other = (chain_only, paper_only) if method == "chain" else (paper_only, chain_only)
+    if method == "clock":  # the clock program: cells and hold
+        chain_only, paper_only = ({"cells": args.cells, "hold": args.hold},
+                                  {"dictionary": args.dictionary,
+                                   "interpolation": args.interpolation, "solver": args.solver})
+    mine, other = (paper_only, chain_only) if method == "paper" else (chain_only, paper_only)
     given = [f"--{k}" for k, v in other.items() if v is not None]
     if given:
         raise DensnavError(f"{', '.join(given)}: not an option of method {method!r}")
     solvers = CHAIN_SOLVERS if method == "chain" else PAPER_SOLVERS
-    if args.solver is not None and args.solver not in solvers:
+    if args.solver is not None and method != "clock" and args.solver not in solvers:
         raise DensnavError(f"--solver {args.solver}: method {method!r} solves with one of "
                            f"{list(solvers)}")
     out = {k: v for k, v in mine.items() if v is not None}
     if args.solver is not None:
         out["solver"] = args.solver
-    if method == "chain" and args.cells is not None and len(args.cells) == 1:
+    if method in ("chain", "clock") and args.cells is not None and len(args.cells) == 1:
         out["cells"] = args.cells[0]
     return out
 
@@ -107,7 +111,11 @@ def method_options(args: argparse.Namespace, method: str) -> dict[str, Any]:
 def describe(result: Any, method: str) -> str:
     """One line on the result (and its notes)."""
     s = result.summary()
-    if method == "chain":
+    if method == "clock":
+        what = (f"{'x'.join(map(str, s['cells']))} cells x {s['steps']:,} steps of "
+                f"{s['delta']:.4g} s, {s['events']:,} policy changes, peak memory "
+                f"{s['peak_rss_mib']:.0f} MiB")
+    elif method == "chain":
         size = "x".join(map(str, s["cells"]))
         what = (f"{size} cells ({s['n_viable_cells']:,} viable), {s['solver']}, "
                 f"upper bound {s['objective_upper_bound']:.4g}")

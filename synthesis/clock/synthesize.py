@@ -11,6 +11,7 @@ minus a penalty outside the ball), the moving sets' cells per level, and one bac
 
 from __future__ import annotations
 
+import resource
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -174,7 +175,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     Length: one linear recipe (chain, horizon, tail, penalties, sweep, report) whose steps
     share many locals; splitting it would pass them all around.
     """
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     fields = _fields_of(operators, problem)
     m = int(operators.n_inputs)
     grid = _grid(problem, cells)
@@ -277,8 +278,12 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     controls = _action_controls(chain)
     base = controls(np.arange(grid.n_cells), sol.base)
     events = controls(sol.event_cells, sol.event_actions)
-    report |= {"events": int(sol.event_steps.size), "n_viable_cells": int(live.sum())}
     seconds = time.perf_counter() - t_start
+    report |= {"events": int(sol.event_steps.size), "n_viable_cells": int(live.sum()),
+               "program_size": {"cells": grid.n_cells, "steps": K, "actions": chain.n_actions,
+                                "occupancy_variables": grid.n_cells * K * chain.n_actions},
+               "cpu_seconds": round(time.process_time() - cpu_start, 3),
+               "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     info = dict(report, solve_seconds=round(seconds, 3),
                 operators=getattr(operators, "name", type(operators).__name__))
     controller = ClockChainController(
