@@ -81,54 +81,73 @@ class StepOperator:
 
     def __init__(self, chain: ControlledChain) -> None:
         n = chain.grid.n_cells
-        self.n = n
-        self.shape = chain.action_shape
+        self.n, self.shape = n, chain.action_shape
+        m, K = len(self.shape), max(self.shape)
+        self.m, self.K = m, K
         nb = chain.neighbours
-        blocks = [_difference_rows(np.where(chain.live[:, None], chain.fixed, 0.0)[:, None, :],
-                                   nb)]
-        self.offsets, self.slices = [], []
+        fixed = np.where(chain.live[:, None], chain.fixed, 0.0)
+        self.has_fixed = bool(np.any(fixed > 0))
+        blocks = [_difference_rows(fixed[:, None, :], nb)] if self.has_fixed else []
         A = chain.allowed & chain.live[:, None]
         W = A.reshape(n, *self.shape)
-        start = n
+        self.offset = np.full((m, n, K), -np.inf)
         for j, inp in enumerate(chain.rates.inputs):
-            blocks.append(_difference_rows(inp.rates, nb[:, inp.slots]))
-            axes = tuple(a + 1 for a in range(len(self.shape)) if a != j)
+            rates = np.zeros((n, K, inp.rates.shape[2]))  # atoms padded to K across inputs
+            rates[:, :inp.n_atoms] = inp.rates
+            blocks.append(_difference_rows(rates, nb[:, inp.slots]))
+            axes = tuple(a + 1 for a in range(m) if a != j)
             ok = W.any(axis=axes) if axes else W
-            self.offsets.append(np.where(ok | ~chain.live[:, None], 0.0, -np.inf))
-            self.slices.append(slice(start, start + n * inp.n_atoms))
-            start += n * inp.n_atoms
+            self.offset[j, :, :inp.n_atoms] = np.where(ok | ~chain.live[:, None], 0.0, -np.inf)
         self.M = sp.vstack(blocks).tocsr()
-        joint_ok = _joint_offsets(self.offsets)
+        self.rows = np.arange(n)
+        self.flat = (np.arange(m)[:, None] * n + self.rows[None, :]) * K  # (m, N)
+        joint_ok = _joint_offsets([self.offset[j, :, :k] for j, k in enumerate(self.shape)])
         coupled = chain.live & np.any((joint_ok == 0.0) & ~A, axis=1)
         self.coupled = np.flatnonzero(coupled)
         self.coupled_offset = np.where(A[self.coupled], 0.0, -np.inf)
 
-    def products(self, Z: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """For the columns of Z (N, c): the fixed part (N, c) and per input (N, K_j, c)."""
+    def products(self, Z: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        """For the columns of Z (N, c): the fixed part (N, c) (None without one) and the
+        inputs' parts (m, N, K, c)."""
         Y = self.M @ Z
-        return Y[:self.n], [Y[s].reshape(self.n, -1, Z.shape[1]) for s in self.slices]
+        n0 = self.n if self.has_fixed else 0
+        return (Y[:n0] if self.has_fixed else None,
+                Y[n0:].reshape(self.m, self.n, self.K, Z.shape[1]))
 
-    def choose(self, parts: list[np.ndarray], current: list[np.ndarray], tol: float
-               ) -> list[np.ndarray]:
-        """Per input the atom of the best admissible action for the first column (ties keep
-        ``current``)."""
-        rows = np.arange(self.n)
-        out = []
-        for s, off, cur in zip(parts, self.offsets, current, strict=True):
-            S = s[:, :, 0] + off
-            best = np.argmax(S, axis=1)
-            keep = S[rows, cur] >= S[rows, best] - tol
-            out.append(np.where(keep, cur, best))
+    def choose(self, parts: np.ndarray, current: np.ndarray, tol: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(m, N) per input the atom of the best admissible action for the first column (ties
+        keep ``current``), and (N,) that action's ``Q_a Z[:, 0]`` (a loop over the few atoms:
+        cheaper than an argmax along a short axis)."""
+        S = parts[..., 0] + self.offset  # (m, N, K)
+        top = S[:, :, 0].copy()
+        best = np.zeros(current.shape, dtype=np.int64)
+        at_cur = S[:, :, 0].copy()
+        for k in range(1, self.K):
+            better = S[:, :, k] > top
+            top = np.where(better, S[:, :, k], top)
+            best[better] = k
+            mine = current == k
+            at_cur[mine] = S[:, :, k][mine]
+        keep = at_cur >= top - tol
+        out = np.where(keep, current, best)
+        value = np.where(keep, at_cur, top)
         if self.coupled.size:
             c = self.coupled
-            J = _joint_offsets([p[c, :, 0] for p in parts]) + self.coupled_offset
-            cur = np.ravel_multi_index(tuple(x[c] for x in current), self.shape)
-            best = np.argmax(J, axis=1)
+            J = _joint_offsets([parts[j, c, :k, 0] for j, k in enumerate(self.shape)])
+            J = J + self.coupled_offset
+            cur = np.ravel_multi_index(tuple(current[:, c]), self.shape)
+            best_c = np.argmax(J, axis=1)
             r = np.arange(c.size)
-            act = np.where(J[r, cur] >= J[r, best] - tol, cur, best)
-            for j, k in enumerate(np.unravel_index(act, self.shape)):
-                out[j][c] = k
-        return out
+            act = np.where(J[r, cur] >= J[r, best_c] - tol, cur, best_c)
+            out[:, c] = np.stack(np.unravel_index(act, self.shape))
+            value[:, c] = 0.0
+            value[0, c] = J[r, np.ravel_multi_index(tuple(out[:, c]), self.shape)]
+        return out, value.sum(axis=0)
+
+    def gather(self, parts: np.ndarray, atoms: np.ndarray, column: int) -> np.ndarray:
+        """(N,) the inputs' parts of ``column`` summed under ``atoms`` (m, N)."""
+        return parts[..., column].reshape(-1)[self.flat + atoms].sum(axis=0)
 
 
 def _difference_rows(rates: np.ndarray, nb: np.ndarray) -> sp.csr_matrix:
@@ -191,33 +210,35 @@ def backward_sweep(chain: ControlledChain, *, n_steps: int, delta: float,
         cols.append(np.zeros(N))
     Z = np.where(live[:, None], np.stack(cols, axis=1), 0.0)
     livef = live[:, None].astype(float)
-    current = list(np.unravel_index(np.asarray(terminal_action, dtype=np.int64), op.shape))
+    current = np.stack(np.unravel_index(np.asarray(terminal_action, dtype=np.int64),
+                                        op.shape))
     max_rate = chain.rates.max_rate()
     steps, cells, actions = [], [], []
-    base = [np.arange(N) * inp.n_atoms for inp in chain.rates.inputs]
+    all_live = bool(live.all())
     for k in range(n_steps - 1, -1, -1):
         fixed, parts = op.products(Z)
-        tol = IMPROVEMENT_TOL * max(float(np.max(np.abs(Z[:, 0]))), 1.0) * max_rate
-        atoms = op.choose(parts, current, tol)
-        step = fixed
-        for p, a, b in zip(parts, atoms, base, strict=True):
-            step += p.reshape(-1, Z.shape[1])[b + a]
+        tol = IMPROVEMENT_TOL * max(float(np.abs(Z[:, 0]).max()), 1.0) * max_rate
+        atoms, value = op.choose(parts, current, tol)
+        step = np.empty_like(Z)
+        step[:, 0] = value
+        for c in range(1, Z.shape[1]):
+            step[:, c] = op.gather(parts, atoms, c)
+        if fixed is not None:
+            step += fixed
         step[:, 0] += reward(k)
         if io is not None:
             pen = penalty(k)
             step[:, 0] -= pen
             step[:, io] += pen
-        step *= livef
+        if not all_live:
+            step *= livef
         Z += delta * step
-        diff = atoms[0] != current[0]
-        for a, c in zip(atoms[1:], current[1:], strict=True):
-            diff |= a != c
-        changed = np.flatnonzero(diff & live)
+        changed = np.flatnonzero((atoms != current).any(axis=0) & live)
         if k < n_steps - 1 and changed.size:
             # the action ``current`` starts at step k + 1 on these cells
             steps.append(np.full(changed.size, k + 1, dtype=np.int64))
             cells.append(changed)
-            actions.append(np.ravel_multi_index(tuple(c[changed] for c in current), op.shape))
+            actions.append(np.ravel_multi_index(tuple(current[:, changed]), op.shape))
         current = atoms
 
     def column(i: int | None) -> np.ndarray:
