@@ -14,7 +14,10 @@ control at t is zero), the controller commands ``(centre - x) / hold``, which pu
 robot on the cell's centre in one period. Without it the multilinear reading near a parking
 cell is a proportional law of gain ``u_max / h``, which a held loop overshoots when
 ``u_max hold / h > 2``: the robot chatters around the cell with amplitude up to
-``u_max hold`` (measured on Example 2 with a deadline, 64 x 64: 1 % of the objective).
+``u_max hold``. Likewise, where one held period would carry the robot across a switching
+surface of an axis's control (the control read at the period's end points back: two cells
+the chain cycles between, or the two sides of a ridge of V), that component is shortened so
+that the robot stops where it changes sign (bisection along the period's chord).
 
 The artifact kind is ``"clock_chain_controller"``.
 """
@@ -34,6 +37,8 @@ from densnav_data.provenance import provenance as make_provenance
 from synthesis.chain.grid import CellGrid
 
 KIND = "clock_chain_controller"
+#: bisections locating where a reversing control changes sign along one held period
+LANDING_BISECTIONS = 6
 
 
 class ClockChainController:
@@ -122,7 +127,8 @@ class ClockChainController:
             out[ok] = self.event_controls[pos[ok]]
         return out
 
-    def _read(self, X: np.ndarray, t: np.ndarray, table: np.ndarray | None) -> np.ndarray:
+    def _read(self, X: np.ndarray, t: np.ndarray, table: np.ndarray | None, *,
+              land: bool = True) -> np.ndarray:
         """Controls at the rows of X, multilinear between cell centres (``table`` (N, m) if
         given, else the clocked controls at t)."""
         g = self.grid
@@ -144,9 +150,34 @@ class ClockChainController:
         ex = self.exact[own]
         if ex.any():
             U[ex] = at(own[ex], t[ex])
-        if self.landing > 0:
-            park = np.flatnonzero(np.all(at(own, t) == 0.0, axis=1))
-            U[park] = (g.centres(own[park]) - X[park]) / self.landing
+        if self.landing > 0 and table is None and land:
+            U = self._land(X, t, U, own, at)
+        return U
+
+    def _land(self, X: np.ndarray, t: np.ndarray, U: np.ndarray, own: np.ndarray,
+              at: Any) -> np.ndarray:
+        """The landing rules of the module docstring (single integrator held ``landing`` s)."""
+        hold = self.landing
+        park = np.flatnonzero(np.all(at(own, t) == 0.0, axis=1))
+        U[park] = (self.grid.centres(own[park]) - X[park]) / hold
+        # an axis whose control reverses within one period: stop where it changes sign
+        rows = np.setdiff1d(np.arange(X.shape[0]), park)
+        if not rows.size:
+            return U
+        ahead = self._read(X[rows] + U[rows] * hold, t[rows], None, land=False)
+        flip = U[rows] * ahead < 0.0
+        if not flip.any():
+            return U
+        r = rows[flip.any(axis=1)]
+        lo, hi = np.zeros((r.size, self.n_dims)), np.ones((r.size, self.n_dims))
+        sign = np.sign(U[r])
+        for _ in range(LANDING_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            u_mid = self._read(X[r] + U[r] * hold * mid, t[r], None, land=False)
+            same = u_mid * sign > 0.0
+            lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+        scale = np.where(flip[np.isin(rows, r)], lo, 1.0)
+        U[r] = U[r] * scale
         return U
 
     def __call__(self, X: np.ndarray, t: float | np.ndarray | None = None) -> np.ndarray:

@@ -176,7 +176,8 @@ def backward_sweep(chain: ControlledChain, *, n_steps: int, delta: float,
                    reward: Callable[[int], np.ndarray], terminal_value: np.ndarray,
                    terminal_action: np.ndarray,
                    penalty: Callable[[int], np.ndarray | None] | None = None,
-                   terminal_penalty: np.ndarray | None = None) -> ClockSolution:
+                   terminal_penalty: np.ndarray | None = None,
+                   value_scale: float = 1.0) -> ClockSolution:
     """The Bellman recursion of the module docstring, from step ``n_steps - 1`` down to 0.
 
     Parameters
@@ -193,6 +194,10 @@ def backward_sweep(chain: ControlledChain, *, n_steps: int, delta: float,
         ``penalty(k) -> (N,)`` or None: the penalty rate on step k.
     terminal_penalty
         (N,) penalty at the last step's end (None: none).
+    value_scale
+        The size of the objective's values (not the penalties'): ties are decided relative
+        to it (a tolerance relative to the penalised values would be the penalty's size and
+        leave the robot parked a few cells from the objective's peak).
     """
     op = StepOperator(chain)
     live = chain.live
@@ -217,7 +222,7 @@ def backward_sweep(chain: ControlledChain, *, n_steps: int, delta: float,
     all_live = bool(live.all())
     for k in range(n_steps - 1, -1, -1):
         fixed, parts = op.products(Z)
-        tol = IMPROVEMENT_TOL * max(float(np.abs(Z[:, 0]).max()), 1.0) * max_rate
+        tol = IMPROVEMENT_TOL * max(value_scale, 1e-300) * max_rate
         atoms, value = op.choose(parts, current, tol)
         step = np.empty_like(Z)
         step[:, 0] = value

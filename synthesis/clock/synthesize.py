@@ -261,7 +261,8 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
 
     sol = backward_sweep(chain, n_steps=K, delta=delta, reward=reward, terminal_value=terminal,
                          terminal_action=terminal_action, penalty=penalty,
-                         terminal_penalty=terminal_penalty)
+                         terminal_penalty=terminal_penalty,
+                         value_scale=bmax * T + float(np.max(np.abs(terminal))))
     live = chain.live
     J = float(d[live] @ (sol.V0 + sol.O0 + sol.P0)[live])
     if deadline is not None:
