@@ -11,6 +11,7 @@ from densnav.cli import main
 from densnav.evaluation import evaluate
 from densnav_data.errors import DensnavError
 from synthesis.actuation import analytic_operators
+from synthesis.baselines import make_baseline
 from synthesis.chain.synthesize import synthesize_chain
 from synthesis.clock.synthesize import synthesize_clock
 from synthesis.methods import method_of
@@ -153,3 +154,21 @@ def test_cli_synthesizes_a_moving_set_problem_with_the_clock(tmp_path, capsys):
     ctl = load_policy(out)
     assert ctl.deadline is None and ctl.tail is not None
     assert ctl(np.array([[-0.6, 0.0]]), 30.0).shape == (1, 2)
+
+
+@pytest.mark.slow
+def test_two_targets_clock_feedback_achieves_its_prediction_and_the_clock_baseline():
+    # the clock program follows the swapping weights; held at 0.1 s in MuJoCo its feedback
+    # achieves the chain's prediction within the 2 % and at least the clock-reading
+    # proportional baseline (sat(5 (c(t) - x)), towards the instantaneous peak); on 64 x 64
+    # cells: the robot parks on a cell centre, h / sqrt(2) from a target (32 x 32 loses 0.8 %)
+    p = suite("two-targets")
+    res = synthesize_clock(p, analytic_operators(p), cells=64, horizon=120.0)
+    X0 = p.initial.sample(np.random.default_rng(0), 40)
+    ev = evaluate(p, res.controller, X0=X0, horizon=120.0, progress=False,
+                  reference_rollouts=0)
+    base = evaluate(p, make_baseline("proportional", p), X0=X0, horizon=120.0,
+                    progress=False, reference_rollouts=0, check_problem=False)
+    J, pred = ev.metrics["objective_mc"], res.objective_predicted
+    assert abs(J - pred) <= 0.02 * pred
+    assert J >= base.metrics["objective_mc"] - 2 * base.metrics["objective_mc_stderr"]
