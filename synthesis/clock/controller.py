@@ -14,10 +14,14 @@ control at t is zero), the controller commands ``(centre - x) / hold``, which pu
 robot on the cell's centre in one period. Without it the multilinear reading near a parking
 cell is a proportional law of gain ``u_max / h``, which a held loop overshoots when
 ``u_max hold / h > 2``: the robot chatters around the cell with amplitude up to
-``u_max hold``. Likewise, where one held period would carry the robot across a switching
-surface of an axis's control (the control read at the period's end points back: two cells
-the chain cycles between, or the two sides of a ridge of V), that component is shortened so
-that the robot stops where it changes sign (bisection along the period's chord).
+``u_max hold``. Where the period would end in a parking cell, the control lands on that
+cell's centre (clipped to the box). Where one held period would carry the robot across a
+switching surface of an axis's control (the control read at the period's end points back:
+two cells the chain cycles between, or the two sides of a ridge of V), that component is
+shortened so that the robot stops where it reverses (bisection along the period's chord).
+The last two rules change the direction of the held control, so they are not applied on the
+``exact`` cells near a hard set, whose actions were checked for their own sweeps; elsewhere
+no control in the box reaches a hard set within one period.
 
 The artifact kind is ``"clock_chain_controller"``.
 """
@@ -156,28 +160,38 @@ class ClockChainController:
 
     def _land(self, X: np.ndarray, t: np.ndarray, U: np.ndarray, own: np.ndarray,
               at: Any) -> np.ndarray:
-        """The landing rules of the module docstring (single integrator held ``landing`` s)."""
-        hold = self.landing
-        park = np.flatnonzero(np.all(at(own, t) == 0.0, axis=1))
-        U[park] = (self.grid.centres(own[park]) - X[park]) / hold
-        # an axis whose control reverses within one period: stop where it changes sign
-        rows = np.setdiff1d(np.arange(X.shape[0]), park)
+        """The landing rules of the module docstring (single integrator held ``landing`` s);
+        rows in ``exact`` cells (near a hard set) take only the first."""
+        hold, g = self.landing, self.grid
+        park = np.all(at(own, t) == 0.0, axis=1)
+        U[park] = (g.centres(own[park]) - X[park]) / hold
+        rows = np.flatnonzero(~park & ~self.exact[own])
         if not rows.size:
             return U
+        # the period ends in a parking cell: land on its centre
+        end = g.cell_of(X[rows] + U[rows] * hold)
+        lands = np.all(at(end, t[rows]) == 0.0, axis=1)
+        r = rows[lands]
+        U[r] = np.clip((g.centres(end[lands]) - X[r]) / hold, -self.u_max_vector,
+                       self.u_max_vector)
+        rows = rows[~lands]
+        if not rows.size:
+            return U
+        # an axis whose control reverses within one period: stop where it changes sign
         ahead = self._read(X[rows] + U[rows] * hold, t[rows], None, land=False)
         flip = U[rows] * ahead < 0.0
-        if not flip.any():
+        keep = flip.any(axis=1)
+        if not keep.any():
             return U
-        r = rows[flip.any(axis=1)]
+        r, flip = rows[keep], flip[keep]
         lo, hi = np.zeros((r.size, self.n_dims)), np.ones((r.size, self.n_dims))
         sign = np.sign(U[r])
         for _ in range(LANDING_BISECTIONS):
             mid = 0.5 * (lo + hi)
             u_mid = self._read(X[r] + U[r] * hold * mid, t[r], None, land=False)
-            same = u_mid * sign > 0.0
+            same = u_mid * sign >= 0.0
             lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
-        scale = np.where(flip[np.isin(rows, r)], lo, 1.0)
-        U[r] = U[r] * scale
+        U[r] = U[r] * np.where(flip, lo, 1.0)
         return U
 
     def __call__(self, X: np.ndarray, t: float | np.ndarray | None = None) -> np.ndarray:

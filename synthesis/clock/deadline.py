@@ -39,10 +39,12 @@ class Deadline:
         far = np.linalg.norm(np.abs(c - self.equilibrium) + 0.5 * grid.h, axis=1)
         return far <= self.radius
 
-    def stabiliser(self, problem: Any, hold: float) -> dict[str, Any]:
-        """The local law after T_c: gain ``1 / (2 hold)`` by default (no overshoot when held)."""
+    def stabiliser(self, problem: Any, hold: float, start: float) -> dict[str, Any]:
+        """The local law from ``start`` (the chain's deadline) on: gain ``1 / (2 hold)`` by
+        default (no overshoot when held)."""
         gain = self.gain if self.gain is not None else (0.5 / hold if hold > 0 else 2.0)
-        return {"time": self.time, "radius": self.radius, "fraction": self.fraction,
+        return {"time": self.time, "start": start, "radius": self.radius,
+                "fraction": self.fraction,
                 "gain": float(gain), "equilibrium": self.equilibrium.tolist()}
 
 

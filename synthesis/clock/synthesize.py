@@ -132,9 +132,12 @@ def _moving_cells(problem: Any, grid: Any, t0: float, t1: float, margin: float
     return out
 
 
-def _horizon(problem: Any, deadline: Deadline | None, horizon: float | None) -> float:
+def _horizon(problem: Any, deadline: Deadline | None, horizon: float | None,
+             hold: float) -> float:
     if deadline is not None:
-        return deadline.time
+        # one control period early: a held control is up to one period stale, and the local
+        # law covers the last period (docs/clock.md, section 3)
+        return deadline.time - hold if deadline.time > 2 * hold else deadline.time
     if horizon is not None:
         return float(horizon)
     syn = problem.synthesis or {}
@@ -182,7 +185,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     if hold is None:
         hold = float((problem.evaluation or {}).get("control_dt", 0.1))
     deadline = parse_deadline(problem)
-    T = _horizon(problem, deadline, horizon)
+    T = _horizon(problem, deadline, horizon, hold)
     if not T > 0:
         raise DensnavError(f"{problem.source}: the clock program's horizon must be > 0, got {T}")
     nodes = cell_nodes(grid.n_dims)
@@ -290,7 +293,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     controller = ClockChainController(
         grid, base, sol.event_steps, sol.event_cells, events, delta, K,
         chain.rates.u_max, tail=tail_controls,
-        deadline=None if deadline is None else deadline.stabiliser(problem, hold),
+        deadline=None if deadline is None else deadline.stabiliser(problem, hold, T),
         exact=chain.hold_zone,
         landing=hold if problem.robot_kind.single_integrator and hold > 0 else 0.0,
         problem=problem.to_dict(), objective_predicted=J,
