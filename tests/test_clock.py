@@ -56,6 +56,9 @@ def test_deadline_holds_in_the_chain_and_costs_objective():
     assert method_of(p) == "clock"
     assert res.report["chain_outside_fraction"] <= 1e-6
     assert res.objective_predicted < free.objective_predicted
+    # the cost of the deadline against the stationary chain program without it (same grid)
+    assert res.report["objective_without_deadline"] > res.objective_predicted
+    assert 0 < res.report["deadline_cost_relative"] < 1
     # the time it needs: from the far corner of delta_0's support (0.8, 0.8) - h/2 to the ball
     assert 0.5 < res.report["minimum_travel_time"] < 1.0
 

@@ -32,7 +32,7 @@ from synthesis.chain.build import (
 from synthesis.chain.chain import ControlledChain
 from synthesis.chain.iteration import policy_iteration
 from synthesis.chain.rates import upwind_rates
-from synthesis.chain.synthesize import _fields_of, _grid
+from synthesis.chain.synthesize import _fields_of, _grid, synthesize_chain
 from synthesis.clock.controller import ClockChainController
 from synthesis.clock.deadline import Deadline, minimum_travel_time, parse_deadline
 from synthesis.clock.program import backward_sweep
@@ -277,6 +277,8 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
                 f"{problem.source}: [stabilization] time = {deadline.time:g} s: the chain "
                 f"leaves {outside:.3g} of delta_0 outside the ball at the deadline; the "
                 "deadline is infeasible on this grid")
+    if deadline is not None:
+        report |= _deadline_cost(problem, operators, grid, hold, J)
     if moving:
         report["chain_moving_occupation"] = float(d[live] @ sol.O0[live]) / scale
     controls = _action_controls(chain)
@@ -300,6 +302,21 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         provenance=provenance(method="clock", cells=list(grid.shape), steps=K, hold=hold),
         info=info)
     return ClockResult("optimal", J, controller, seconds, report, notes)
+
+
+def _deadline_cost(problem: Any, operators: Any, grid: Any, hold: float, J: float
+                   ) -> dict[str, Any]:
+    """The same problem without the deadline, by the stationary chain program on the same
+    grid when it applies (one weight rate, fixed sets): its value and the deadline's cost."""
+    spec = problem.to_dict()
+    spec.pop("stabilization", None)
+    try:
+        free = synthesize_chain(problem.from_dict(spec), operators, cells=list(grid.shape),
+                                hold=hold).objective_predicted
+    except DensnavError as exc:
+        return {"objective_without_deadline": None, "deadline_cost_note": str(exc)}
+    return {"objective_without_deadline": free,
+            "deadline_cost_relative": (free - J) / abs(free) if free else None}
 
 
 def _effort(chain: ControlledChain) -> np.ndarray:
