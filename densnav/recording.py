@@ -17,7 +17,7 @@ Entities (timeline ``sim_time``, a duration in seconds):
 
 For n > 2 (force robot) everything is drawn in the plane of the first two coordinates, with the
 other coordinates at the equilibrium for the fields (m, u, rho) and projected for the rollouts.
-``/domain/unsafe/<name>``      LineStrips2D outline of every unsafe set (static)
+``/domain/unsafe/<name>``      LineStrips2D outline of every unsafe set (a moving one per frame)
 ``/domain/boundary``           LineStrips2D of the domain (static)
 ``/domain/equilibrium``        Points2D target equilibrium (static)
 ``/domain/objective_peaks``    Points2D centres of the objective's bases, if any (static)
@@ -138,6 +138,8 @@ def _log_geometry(rr: Any, rec: Any, sc: _Scene) -> None:
     rec.log("domain/boundary", rr.LineStrips2D([frame.to_display(problem.box.outline())],
                                                 colors=[200, 200, 200]), static=True)
     for region in problem.unsafe:
+        if region.moving:  # drawn per frame at its position (_log_frames)
+            continue
         name = rr.escape_entity_path_part(str(region.name))
         rec.log(f"domain/unsafe/{name}",
                 rr.LineStrips2D([frame.to_display(region.shape.outline())], colors=[230, 40, 40],
@@ -213,6 +215,12 @@ def _log_frames(rr: Any, rec: Any, sc: _Scene, arrows: int, trail_frames: int) -
                                                    colors=[220, 220, 220, 160], radii=0.15))
         rec.log("domain/rollouts/robots",
                 rr.Points2D(frame.to_display(show[:, k]), radii=0.8, colors=colors))
+        for region in problem.unsafe:
+            if region.moving:
+                outline = region.shape.outline() + region.offset(float(t[k]))[0][:2]
+                rec.log(f"domain/unsafe/{rr.escape_entity_path_part(str(region.name))}",
+                        rr.LineStrips2D([frame.to_display(outline)], colors=[230, 40, 40],
+                                        radii=0.6, labels=[f"{region.name} (moving)"]))
         k0 = fidx[max(0, j - trail_frames)]
         seg = show[:, k0:k + 1]
         step = max(1, seg.shape[1] // 30)

@@ -101,6 +101,9 @@ def test_moving_hard_set_is_never_entered_in_mujoco(tmp_path):
         assert np.array_equal(ctl(X, t), res.controller(X, t))
     ev = evaluate(p, ctl, n_rollouts=40, horizon=4.0, progress=False, reference_rollouts=0)
     assert ev.metrics["unsafe_entry_fraction"] == 0.0
+    # the recording draws the set where it is at each frame, the figure reads the clock
+    paths = ev.save(tmp_path / "run")
+    assert paths["recording"].stat().st_size > 0 and paths["figure"].exists()
 
 
 @pytest.mark.slow
