@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from densnav_data.errors import DensnavError
 from densnav_data.jsonable import jsonable
@@ -74,6 +73,8 @@ METRIC_KEYS: dict[str, str] = {
     "time_to_converge_median": "median over converged rollouts of the time after which they stay "
     "inside the radius (null if none converged)",
     "time_to_converge_mean": "mean of the same (null if none converged)",
+    "deadline_fraction": "with [stabilization] kind = 'deadline': fraction of rollouts inside "
+    "the deadline's ball at its time and at every later sample (null without a deadline)",
     "control_effort": "mean over rollouts of int_0^T ||u||^2 dt",
     "max_abs_u": "max |u_j| over all rollouts, times and inputs (as commanded by the policy)",
     "u_max": "the problem's control bound",
@@ -154,20 +155,10 @@ def _fmt(v: Any) -> str:
 
 
 def weight_tail_integrals(problem: NavigationProblem, T: float) -> np.ndarray:
-    """``int_T^inf w_i(t) dt`` for every objective term (state-space closed form; nan if growing).
-
-    With ``s' = F s``, ``w = e . s``: ``int_T^inf w = -e F^{-1} expm(F T) s0`` when F is Hurwitz.
-    """
-    out = []
-    for term in problem.terms:
-        w = term.weight
-        F, s0, e = np.asarray(w.F), np.asarray(w.s0), np.asarray(w.e)
-        if np.max(np.linalg.eigvals(F).real) >= 0:
-            out.append(np.nan)
-            continue
-        sT = scipy.linalg.expm(F * T) @ s0
-        out.append(float(-e @ np.linalg.solve(F, sT)))
-    return np.asarray(out)
+    """``int_T^inf w_i(t) dt`` for every objective term (nan if a weight does not decay): the
+    weight's ``tail_integral`` (for a linear ODE ``s' = F s``, ``w = e . s``:
+    ``-e F^{-1} expm(F T) s0`` when F is Hurwitz)."""
+    return np.asarray([float(term.weight.tail_integral(T)) for term in problem.terms])
 
 
 def weight_tail_abs_bounds(problem: NavigationProblem, T: float) -> np.ndarray:
@@ -284,7 +275,7 @@ def _safety_metrics(problem: NavigationProblem, t: np.ndarray, X: np.ndarray
     W_all = problem.weights(t)
     w0 = W_all[:, 0] / W_all[0, 0] if W_all[0, 0] != 0 else np.ones_like(t)
     for region in problem.unsafe:
-        inside = np.asarray(region.contains(flat)).reshape(R, K)
+        inside = np.asarray(region.contains_at(flat, np.tile(t, R))).reshape(R, K)
         entered = inside.any(axis=1)
         any_entry |= entered
         occ = np.trapezoid(inside.astype(float), t, axis=1)  # time inside, per rollout
@@ -312,13 +303,21 @@ def _convergence_metrics(problem: NavigationProblem, t: np.ndarray, X: np.ndarra
                          radius: float | None) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
     """Converged fraction and times; and the (R, K) distance and inside-the-ball arrays."""
     eq = np.asarray(problem.equilibrium, dtype=float)
+    st = problem.stabilization or {}
+    deadline = st.get("kind") == "deadline"
     if radius is None:
-        radius = 0.05 * float(np.max(problem.box.widths))
+        radius = (float(st["radius"]) if deadline
+                  else 0.05 * float(np.max(problem.box.widths)))
     dist = np.linalg.norm(X - eq, axis=2)  # (R, K)
     inside_eq = dist <= radius
     t_conv = _first_stay_time(inside_eq, t)
     conv = inside_eq[:, -1]
+    held = None
+    if deadline:
+        after = t >= float(st["time"]) - 1e-9
+        held = float(np.mean(inside_eq[:, after].all(axis=1))) if after.any() else None
     out = {
+        "deadline_fraction": held,
         "convergence_radius": float(radius),
         "converged_fraction": float(np.mean(conv)),
         "time_to_converge_median": float(np.median(t_conv[conv])) if conv.any() else None,

@@ -37,6 +37,10 @@ def discount_and_reward(problem: Any) -> tuple[float, Any]:
     rates, amps = [], []
     for k, term in enumerate(problem.terms):
         w = term.weight
+        if not getattr(w, "stationary", True):
+            raise DensnavError(
+                f"{problem.source}: objective[{k}] has a {w.spec.get('kind')} weight; only the "
+                "clock program takes weights given in time (use method 'clock')")
         if w.order != 1:
             raise DensnavError(
                 f"{problem.source}: objective[{k}] has a weight of order K = {w.order}; the "
@@ -169,6 +173,10 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
     by the distance the state can travel in one period (:func:`speed_bounds` x hold, per axis),
     so that no held control reaches them from an admissible cell."""
     lam, reward = discount_and_reward(problem)
+    for region in problem.unsafe:
+        if getattr(region, "moving", False):
+            raise DensnavError(f"{problem.source}: unsafe set {region.name!r} moves; the "
+                               "stationary chain program needs fixed sets (use method 'clock')")
     u_max = problem.u_max_vector(n_inputs)
     rates = upwind_rates(fields, grid, u_max, n_inputs=n_inputs, face_nodes=face_nodes)
     nodes = cell_nodes(grid.n_dims)
