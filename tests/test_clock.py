@@ -13,6 +13,7 @@ from densnav_data.errors import DensnavError
 from synthesis.actuation import analytic_operators
 from synthesis.baselines import make_baseline
 from synthesis.chain.synthesize import synthesize_chain
+from synthesis.clock.deadline import BISECTIONS
 from synthesis.clock.synthesize import synthesize_clock
 from synthesis.methods import method_of
 from synthesis.policies import load_policy
@@ -61,6 +62,25 @@ def test_deadline_holds_in_the_chain_and_costs_objective():
     assert 0 < res.report["deadline_cost_relative"] < 1
     # the time it needs: from the far corner of delta_0's support (0.8, 0.8) - h/2 to the ball
     assert 0.5 < res.report["minimum_travel_time"] < 1.0
+
+
+def test_deadline_fraction_is_met_by_the_multiplier_and_prices_between_hard_and_free():
+    # fraction < 1: the smallest multiplier found by bisection (one sweep per evaluation)
+    # leaves at most 1 - fraction of the mass outside the ball at T_c; relaxing the deadline
+    # raises the objective, which stays below the program's without the deadline
+    st = {"kind": "deadline", "time": 4.0, "radius": 0.1}
+    ops = analytic_operators(suite("example2-narrow"))
+    hard = synthesize_clock(suite("example2-narrow", stabilization=st), ops, cells=32)
+    soft = synthesize_clock(suite("example2-narrow", stabilization=dict(st, fraction=0.9)),
+                            ops, cells=32)
+    outside = soft.report["chain_outside_fraction"]
+    # measured: hard 2.16030 (outside 7e-7), fraction 0.9: 2.18126 (outside 0.0986,
+    # mu 0.376, 22 sweeps), without the deadline 5.60143
+    assert outside <= 0.1
+    assert outside > 100 * hard.report["chain_outside_fraction"]  # the fraction is used
+    assert (hard.objective_predicted < soft.objective_predicted
+            < soft.report["objective_without_deadline"])
+    assert soft.report["deadline_sweeps"] <= 2 + BISECTIONS
 
 
 def test_a_deadline_shorter_than_the_travel_time_is_refused_with_that_time():

@@ -3,14 +3,18 @@
 
 The constraint is linear in the occupancy: at time T_c at least ``fraction`` of delta_0's mass
 lies in the ball of radius r around the equilibrium. The clock program imposes it with a
-penalty on the chain's mass outside the ball at T_c (the constraint's Lagrangian; large enough
-that the chain leaves at most ``synthesis.clock.synthesize.DEADLINE_TOL`` outside for a hard
-deadline). After T_c the local stabiliser ``u = sat(-gain (x - x_e))`` keeps the state in the
-ball. A deadline shorter than the minimum travel time from delta_0's support is refused.
+penalty mu on the chain's mass outside the ball at T_c (the constraint's Lagrangian). For a
+hard deadline mu is large enough that the chain leaves at most
+``synthesis.clock.synthesize.DEADLINE_TOL`` outside; for ``fraction < 1`` mu is the smallest
+multiplier, found by bisection on log mu (:func:`fit_multiplier`, one backward sweep per
+evaluation), at which the chain's outside mass is at most ``1 - fraction``. After T_c the
+local stabiliser ``u = sat(-gain (x - x_e))`` keeps the state in the ball. A deadline
+shorter than the minimum travel time from delta_0's support is refused.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +25,11 @@ from synthesis.chain.build import speed_bounds
 from synthesis.spec import check_keys, number
 
 DEADLINE_KEYS = ("kind", "time", "radius", "fraction", "gain")
+#: bisection steps on log10 mu, over DECADES decades below the hard deadline's multiplier
+BISECTIONS = 20
+DECADES = 12.0
+#: the bisection stops once the outside mass is within this share of the allowed one
+FRACTION_RTOL = 1e-3
 
 
 @dataclass
@@ -86,3 +95,36 @@ def minimum_travel_time(problem: Any, chain: Any, fields: Any, deadline: Deadlin
     t = np.max(share * dist[:, None] / np.maximum(v, 1e-300), axis=1)
     i = int(np.argmax(t))
     return float(t[i]), c[i]
+
+
+def fit_multiplier(sweep: Callable[[float], tuple[float, Any]], allowed: float, mu_max: float,
+                   *, steps: int = BISECTIONS, decades: float = DECADES,
+                   rtol: float = FRACTION_RTOL) -> tuple[float, Any, int]:
+    """The smallest multiplier mu in ``[mu_max 10^-decades, mu_max]`` whose sweep leaves at
+    most ``allowed`` of the mass outside the ball, by bisection on log10 mu.
+
+    ``sweep(mu) -> (outside, payload)``; the outside mass is non-increasing in mu (the
+    Lagrangian's optimiser trades objective for the constraint as mu grows). Returns
+    ``(mu, payload, sweeps)`` for the best feasible mu found; if even ``mu_max`` leaves more
+    than ``allowed`` outside, its own sweep (the caller refuses the deadline).
+    """
+    hi = np.log10(mu_max)
+    out_hi, best = sweep(mu_max)
+    if out_hi > allowed:
+        return mu_max, best, 1
+    lo = hi - decades
+    out_lo, low = sweep(10.0 ** lo)
+    if out_lo <= allowed:
+        return 10.0 ** lo, low, 2
+    n = 2
+    for _ in range(steps):
+        if allowed - out_hi <= rtol * allowed:
+            break
+        mid = 0.5 * (lo + hi)
+        out, payload = sweep(10.0 ** mid)
+        n += 1
+        if out <= allowed:
+            hi, out_hi, best = mid, out, payload
+        else:
+            lo = mid
+    return 10.0 ** hi, best, n

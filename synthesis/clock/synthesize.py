@@ -34,7 +34,7 @@ from synthesis.chain.iteration import policy_iteration
 from synthesis.chain.rates import upwind_rates
 from synthesis.chain.synthesize import _fields_of, _grid, synthesize_chain
 from synthesis.clock.controller import ClockChainController
-from synthesis.clock.deadline import Deadline, minimum_travel_time, parse_deadline
+from synthesis.clock.deadline import Deadline, fit_multiplier, minimum_travel_time, parse_deadline
 from synthesis.clock.program import backward_sweep
 from synthesis.timeweights import PiecewiseWeight
 
@@ -222,7 +222,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
             raise DensnavError(f"{problem.source}: [stabilization] radius = {deadline.radius:g}"
                                " holds no whole cell; use more cells or a larger radius")
         terminal = np.full(grid.n_cells, after)
-        terminal_penalty = np.where(inside, 0.0, scale)
+        terminal_penalty = np.where(inside, 0.0, 1.0)  # times the multiplier
         terminal_action, tail_controls = zero, None
     else:
         terminal_penalty = None
@@ -262,14 +262,26 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     def reward(k: int) -> np.ndarray:
         return B @ W[k]
 
-    sol = backward_sweep(chain, n_steps=K, delta=delta, reward=reward, terminal_value=terminal,
-                         terminal_action=terminal_action, penalty=penalty,
-                         terminal_penalty=terminal_penalty,
-                         value_scale=bmax * T + float(np.max(np.abs(terminal))))
     live = chain.live
+
+    def sweep(mu: float) -> tuple[float, Any]:
+        out = backward_sweep(chain, n_steps=K, delta=delta, reward=reward,
+                             terminal_value=terminal, terminal_action=terminal_action,
+                             penalty=penalty, terminal_penalty=(
+                                 None if terminal_penalty is None else mu * terminal_penalty),
+                             value_scale=bmax * T + float(np.max(np.abs(terminal))))
+        return (0.0 if terminal_penalty is None else float(d[live] @ out.P0[live]) / mu / mass,
+                out)
+
+    mu = scale
+    if deadline is not None and deadline.fraction < 1.0:
+        mu, sol, n_sweeps = fit_multiplier(sweep, 1.0 - deadline.fraction, scale)
+        report |= {"deadline_multiplier": mu, "deadline_sweeps": n_sweeps}
+    else:
+        sol = sweep(scale)[1]
     J = float(d[live] @ (sol.V0 + sol.O0 + sol.P0)[live])
     if deadline is not None:
-        outside = float(d[live] @ sol.P0[live]) / scale / mass
+        outside = float(d[live] @ sol.P0[live]) / mu / mass
         report["chain_outside_fraction"] = outside
         report["objective_penalised"] = float(d[live] @ sol.V0[live])
         if outside > max(DEADLINE_TOL, 1.0 - deadline.fraction):
