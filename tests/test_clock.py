@@ -81,6 +81,12 @@ def test_deadline_fraction_is_met_by_the_multiplier_and_prices_between_hard_and_
     assert (hard.objective_predicted < soft.objective_predicted
             < soft.report["objective_without_deadline"])
     assert soft.report["deadline_sweeps"] <= 2 + BISECTIONS
+    # the LP optimum at the jump (the two bracketing policies mixed to exactly 0.1 outside,
+    # measured 2.18129 at share 0.179) is at least the feasible policy's value, and below the
+    # value without the deadline
+    mixed = soft.report["objective_mixture"]
+    assert 0 < soft.report["mixture_share"] < 1
+    assert soft.objective_predicted <= mixed < soft.report["objective_without_deadline"]
 
 
 def test_a_deadline_shorter_than_the_travel_time_is_refused_with_that_time():

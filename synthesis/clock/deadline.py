@@ -99,23 +99,26 @@ def minimum_travel_time(problem: Any, chain: Any, fields: Any, deadline: Deadlin
 
 def fit_multiplier(sweep: Callable[[float], tuple[float, Any]], allowed: float, mu_max: float,
                    *, steps: int = BISECTIONS, decades: float = DECADES,
-                   rtol: float = FRACTION_RTOL) -> tuple[float, Any, int]:
+                   rtol: float = FRACTION_RTOL) -> tuple[float, Any, Any, int]:
     """The smallest multiplier mu in ``[mu_max 10^-decades, mu_max]`` whose sweep leaves at
     most ``allowed`` of the mass outside the ball, by bisection on log10 mu.
 
     ``sweep(mu) -> (outside, payload)``; the outside mass is non-increasing in mu (the
     Lagrangian's optimiser trades objective for the constraint as mu grows). Returns
-    ``(mu, payload, sweeps)`` for the best feasible mu found; if even ``mu_max`` leaves more
+    ``(mu, payload, below, sweeps)``: the best feasible mu found and its sweep, and
+    ``(outside, sweep)`` at the largest infeasible mu tried (None if there is none): at a
+    jump of the outside mass the LP optimum mixes these two. If even ``mu_max`` leaves more
     than ``allowed`` outside, its own sweep (the caller refuses the deadline).
     """
     hi = np.log10(mu_max)
     out_hi, best = sweep(mu_max)
     if out_hi > allowed:
-        return mu_max, best, 1
+        return mu_max, best, None, 1
     lo = hi - decades
-    out_lo, low = sweep(10.0 ** lo)
+    out_lo, payload = sweep(10.0 ** lo)
     if out_lo <= allowed:
-        return 10.0 ** lo, low, 2
+        return 10.0 ** lo, payload, None, 2
+    low = (out_lo, payload)
     n = 2
     for _ in range(steps):
         if allowed - out_hi <= rtol * allowed:
@@ -126,5 +129,5 @@ def fit_multiplier(sweep: Callable[[float], tuple[float, Any]], allowed: float, 
         if out <= allowed:
             hi, out_hi, best = mid, out, payload
         else:
-            lo = mid
-    return 10.0 ** hi, best, n
+            lo, low = mid, (out, payload)
+    return 10.0 ** hi, best, low, n

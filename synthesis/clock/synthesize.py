@@ -273,9 +273,9 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         return (0.0 if terminal_penalty is None else float(d[live] @ out.P0[live]) / mu / mass,
                 out)
 
-    mu = scale
+    mu, below = scale, None
     if deadline is not None and deadline.fraction < 1.0:
-        mu, sol, n_sweeps = fit_multiplier(sweep, 1.0 - deadline.fraction, scale)
+        mu, sol, below, n_sweeps = fit_multiplier(sweep, 1.0 - deadline.fraction, scale)
         report |= {"deadline_multiplier": mu, "deadline_sweeps": n_sweeps}
     else:
         sol = sweep(scale)[1]
@@ -283,6 +283,8 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     if deadline is not None:
         outside = float(d[live] @ sol.P0[live]) / mu / mass
         report["chain_outside_fraction"] = outside
+        if below is not None:
+            report |= _mixture(J, outside, below, 1.0 - deadline.fraction, d[live], live)
         report["objective_penalised"] = float(d[live] @ sol.V0[live])
         if outside > max(DEADLINE_TOL, 1.0 - deadline.fraction):
             raise DensnavError(
@@ -314,6 +316,19 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
         provenance=provenance(method="clock", cells=list(grid.shape), steps=K, hold=hold),
         info=info)
     return ClockResult("optimal", J, controller, seconds, report, notes)
+
+
+def _mixture(J: float, out_hi: float, below: tuple[float, Any], allowed: float,
+             d: np.ndarray, live: np.ndarray) -> dict[str, float]:
+    """The LP optimum at a jump of the outside mass: the share p of the policy ``below``
+    (``(outside, sweep)``, infeasible alone) mixed with the feasible one (objective J,
+    outside ``out_hi``) so that exactly ``allowed`` is outside, and the mixture's objective
+    (each robot would draw its policy at the start; reported, not a controller)."""
+    out_lo, low = below
+    p = float(np.clip((allowed - out_hi) / (out_lo - out_hi), 0.0, 1.0)) if out_lo > out_hi \
+        else 0.0
+    J_lo = float(d @ (low.V0 + low.O0 + low.P0)[live])
+    return {"objective_mixture": (1 - p) * J + p * J_lo, "mixture_share": p}
 
 
 def _deadline_cost(problem: Any, operators: Any, grid: Any, hold: float, J: float
