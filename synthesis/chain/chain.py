@@ -177,9 +177,11 @@ class ControlledChain:
         reward = np.asarray(reward, dtype=float)
         return reward if reward.ndim == 1 else np.einsum("na,na->n", policy.weights, reward)
 
-    def solver(self, policy: Policy) -> ChainSolver:
-        """The (factorised) operator ``lambda I - Q`` of ``policy`` on the viable cells."""
-        return ChainSolver(self.operator(policy), self.grid.n_dims)
+    def solver(self, policy: Policy, hint: np.ndarray | None = None) -> ChainSolver:
+        """The (factorised) operator ``lambda I - Q`` of ``policy`` on the viable cells;
+        ``hint`` (N,) a previous value function, ordering the iterative solver's cells."""
+        h = None if hint is None else np.asarray(hint, dtype=float)[self.live_cells]
+        return ChainSolver(self.operator(policy), self.grid.n_dims, h)
 
     def evaluate(self, policy: Policy, *, V0: np.ndarray | None = None,
                  reward: np.ndarray | None = None, solver: ChainSolver | None = None

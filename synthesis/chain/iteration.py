@@ -138,7 +138,7 @@ def policy_iteration(chain: ControlledChain, initial: Policy | None = None, *,
         policy = initial
     V = None
     for it in range(1, max_iterations + 1):
-        solver = chain.solver(policy)
+        solver = chain.solver(policy, hint=V)
         V = chain.value_only(policy, V0=V, reward=b, solver=solver)
         new = greedy(chain, V, policy, frozen=frozen, reward=b)
         if np.array_equal(new.indices(), policy.indices()):
