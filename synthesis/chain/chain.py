@@ -13,7 +13,11 @@ inputs' atom counts); its rates are the fixed rates plus each input's atom rates
   over one control period reaches a hard set, see :mod:`synthesis.chain.build`);
 * a cell is not viable if it has no admissible action or a control-independent (drift) rate
   moves its mass into a blocked cell; non-viable cells are blocked in turn, to a fixed point.
-  Control-independent rates through a box face are dropped (the face reflects) and counted.
+  Control-independent rates through a box face are dropped (the face reflects) and counted,
+  and an input's *minor* rates through a box face are dropped too (its flux along an axis
+  another input is principal for: a fitted model's small cross terms, 1e-4 m/s on the flow
+  robot, would otherwise forbid every control that cancels an outward drift at a corner and,
+  cell by cell, make half the box non-viable). The box is the model's domain, not an obstacle.
 
 A policy gives each cell weights over the actions (a row summing to 1). Its value function
 and occupancy are one sparse solve each: ``(lambda I - Q) V = b`` and
@@ -256,8 +260,11 @@ def _admissible(rates: UpwindRates, neighbours: np.ndarray, blocked: np.ndarray,
         bad_target = outside | ~live[np.maximum(neighbours, 0)]
         ok = live & ~np.any((fixed > tol) & bad_target & ~outside, axis=1)
         per_input = []
-        for inp in rates.inputs:
-            bad = bad_target[:, inp.slots]  # (N, S)
+        for j, inp in enumerate(rates.inputs):
+            bad = bad_target[:, inp.slots].copy()  # (N, S)
+            minor = np.array([rates.principal[s // 2] != j for s in inp.slots], dtype=bool)
+            if minor.any():
+                bad[:, minor] &= ~outside[:, inp.slots[minor]]
             per_input.append(inp.valid & ~np.any((inp.rates > tol) & bad[:, None, :], axis=2))
         allowed = joint(per_input)
         if action_mask is not None:

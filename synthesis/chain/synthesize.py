@@ -26,6 +26,7 @@ from synthesis.chain.grid import CellGrid
 from synthesis.chain.iteration import filled_values, greedy
 from synthesis.chain.lookahead import MAX_LANDING, Lookahead, lookahead_zone
 from synthesis.chain.solve import SOLVERS, ChainSolution, solve_chain, solve_occupation_constrained
+from synthesis.chain.uncertainty import ObjectiveInterval, objective_interval
 from synthesis.chain.verify import MAX_ROUNDS, next_bounds, satisfied, simulate_occupations
 
 #: default cells per axis by state dimension (measured: see docs/markov-chain.md)
@@ -65,6 +66,7 @@ class ChainResult:
     build_seconds: float
     solve_seconds: float
     notes: list[str] = field(default_factory=list)
+    interval: ObjectiveInterval | None = None
 
     @property
     def grid(self) -> CellGrid:
@@ -90,6 +92,7 @@ class ChainResult:
             "multipliers": self.solution.multipliers,
             "interpolation": self.controller.interpolation,
             "solve_seconds": round(self.solve_seconds, 4),
+            "objective_interval": None if self.interval is None else self.interval.to_dict(),
             "notes": self.notes,
         }
 
@@ -131,6 +134,7 @@ def synthesize_chain(
     hold: float | None = None,
     face_nodes: int = 2,
     memory_limit: int = MEMORY_LIMIT,
+    replicates: Sequence[Any] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> ChainResult:
     """Solve ``problem``'s chain program exactly and recover the feedback.
@@ -157,6 +161,9 @@ def synthesize_chain(
         Gauss points per face axis where a field changes sign on a face.
     memory_limit
         Refuse grids whose estimated peak memory exceeds this many bytes.
+    replicates
+        Bootstrap replicates of the fit (operators like ``operators``): the predicted
+        objective then gets a confidence interval (:mod:`synthesis.chain.uncertainty`).
     progress
         Called with a short message as each level starts.
     """
@@ -192,9 +199,21 @@ def synthesize_chain(
                          f"{last['simulated']} still exceeds gamma after "
                          f"{len(checks)} rounds of tightening")
     controller.info["held_checks"] = checks
+    interval = None
+    if replicates:
+        chain = solution.chain
+
+        def build_for(f: Callable[[np.ndarray], np.ndarray]) -> ControlledChain:
+            return build_chain(problem, f, chain.grid, n_inputs=m, face_nodes=face_nodes,
+                               hold=hold)
+
+        interval = objective_interval(
+            build_for, [_fields_of(r, problem) for r in replicates],
+            chain.controls(solution.policy), hint=solution.evaluation.V, progress=progress)
+        controller.info["objective_interval"] = interval.to_dict()
     seconds = time.perf_counter() - t0
     return ChainResult("optimal", solution.evaluation.value, controller, solution,
-                       solution.chain.upper_bound(), 0.0, seconds, notes)
+                       solution.chain.upper_bound(), 0.0, seconds, notes, interval)
 
 
 def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainSolution,

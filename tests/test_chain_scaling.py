@@ -1,0 +1,94 @@
+"""The chain program in 4-D and with error bars: the flow-ordered iterative solver against LU,
+the memory refusal of 4-D grids, and the bootstrap interval on the predicted objective."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
+
+import synthesis.chain.linalg as linalg
+from densnav_data.errors import DensnavError
+from estimation.operators import double_integrator, single_integrator
+from synthesis.chain.build import build_chain
+from synthesis.chain.grid import CellGrid
+from synthesis.chain.iteration import greedy, policy_iteration
+from synthesis.chain.synthesize import synthesize_chain
+from synthesis.chain.uncertainty import controls_value
+from synthesis.problem import NavigationProblem
+
+SUITE = Path(__file__).resolve().parent.parent / "synthesis" / "problems" / "suite"
+
+
+def suite(name: str) -> NavigationProblem:
+    return NavigationProblem.from_toml(SUITE / f"{name}.toml")
+
+
+@pytest.fixture(scope="module")
+def force_chain():
+    p = suite("force-example2")
+    fields = double_integrator(2, damping=1.0, mass=1.0).fields
+    return build_chain(p, fields, CellGrid.from_cells(p.box, 6), n_inputs=2)
+
+
+def test_flow_order_makes_the_operator_block_upper_triangular(force_chain):
+    chain = force_chain
+    pi = policy_iteration(chain)
+    A = chain.operator(pi.policy)
+    p = linalg.flow_order(A, pi.evaluation.V[chain.live_cells])
+    Ap = A[p][:, p].tocoo()
+    G = A - sp.diags(A.diagonal())
+    _, labels = connected_components(G, directed=True, connection="strong")
+    lab = labels[p]
+    below = Ap.row > Ap.col
+    # every entry below the diagonal joins two cells of the same strongly connected component
+    assert np.all(lab[Ap.row[below]] == lab[Ap.col[below]])
+    assert np.array_equal(np.sort(p), np.arange(A.shape[0]))
+
+
+def test_iterative_solves_equal_lu_and_policy_iteration_agrees(force_chain, monkeypatch):
+    chain = force_chain
+    policy = greedy(chain, chain.reward / chain.discount)
+    A = chain.operator(policy)
+    b = chain.reward[chain.live_cells]
+    d = chain.initial[chain.live_cells]
+    lu = spla.splu(A.tocsc())
+    exact_v, exact_r = lu.solve(b), lu.solve(d, trans="T")
+    direct = policy_iteration(chain)
+    monkeypatch.setattr(linalg, "DIRECT_MAX_UNKNOWNS_HIGH_DIM", 0)
+    S = linalg.ChainSolver(A, 4)
+    assert not S.direct
+    # A is row diagonally dominant by lambda: ||A^-1||_inf <= 1 / lambda, so the relative
+    # error is at most cond_inf(A) <= ||A||_inf / lambda times the relative residual (and the
+    # same in the 1-norm for A^T)
+    cond = spla.norm(A, np.inf) / chain.discount
+    tol = 1e3 * linalg.ITERATIVE_RTOL * cond
+    v, r = S.solve(b), S.solve_transposed(d)
+    assert np.abs(v - exact_v).max() <= tol * np.abs(exact_v).max()
+    assert np.abs(r - exact_r).sum() <= tol * np.abs(exact_r).sum()
+    # policy iteration on the iterative path ends at the same optimum, policy for policy
+    iterative = policy_iteration(chain)
+    assert iterative.evaluation.value == pytest.approx(direct.evaluation.value, rel=1e-9)
+    assert np.array_equal(iterative.policy.indices()[chain.live],
+                          direct.policy.indices()[chain.live])
+
+
+def test_a_4d_grid_too_large_is_refused_with_its_estimate():
+    p = suite("force-example2")
+    with pytest.raises(DensnavError, match=r"64x64x64x64 = 16,777,216 cells needs about "
+                                           r"[0-9.]+ GiB, over the limit of 4.0 GiB"):
+        synthesize_chain(p, double_integrator(2), cells=64)
+
+
+def test_controls_value_is_the_policy_value_on_its_own_chain():
+    # the bracketing-atom mixture of a cell's control has exactly that control's rates
+    p = suite("u-trap")
+    chain = build_chain(p, single_integrator(2).fields, CellGrid.from_cells(p.box, 32),
+                        n_inputs=2)
+    pi = policy_iteration(chain)
+    got = controls_value(chain, chain.controls(pi.policy))
+    assert got == pytest.approx(pi.evaluation.value, rel=1e-10)
