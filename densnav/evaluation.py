@@ -201,6 +201,17 @@ def _reference_values(problem: NavigationProblem, X0: np.ndarray, n_ref: int
     return vals, np.arange(vals.shape[0])
 
 
+def interval_metrics(policy: Any, achieved: float) -> dict[str, Any]:
+    """``objective_predicted_interval`` and ``objective_mc_in_interval`` from the bootstrap
+    interval a controller records in ``info["objective_interval"]`` (null without one)."""
+    interval = (getattr(policy, "info", None) or {}).get("objective_interval")
+    if not interval:
+        return {"objective_predicted_interval": None, "objective_mc_in_interval": None}
+    lo, hi = float(interval["lo"]), float(interval["hi"])
+    return {"objective_predicted_interval": [lo, hi],
+            "objective_mc_in_interval": bool(lo <= achieved <= hi)}
+
+
 def evaluate(
     problem,
     policy,
@@ -302,6 +313,7 @@ def evaluate(
         problem, sim, objective_predicted=objective_predicted,
         convergence_radius=convergence_radius, reference=ref, reference_index=ref_idx, seed=seed,
     )
+    metrics |= interval_metrics(policy, metrics["objective_mc"])
     prov = provenance(
         problem=problem.name, robot=robot.name, robot_model_hash=robot.model_hash,
         n_rollouts=int(n_rollouts), horizon=horizon, control_dt=control_dt, seed=int(seed),

@@ -58,6 +58,9 @@ METRIC_KEYS: dict[str, str] = {
     "objective_mc holds the decaying terms' tails only",
     "objective_predicted": "objective predicted by the program (null if unknown)",
     "objective_relative_gap": "(objective_mc - objective_predicted) / |objective_predicted|",
+    "objective_predicted_interval": "[lo, hi] 95 % bootstrap interval of the prediction (the "
+    "controller's objective on each bootstrap replicate of the fit; null without replicates)",
+    "objective_mc_in_interval": "lo <= objective_mc <= hi (null without an interval)",
     "objective_reference": "open-loop reference bound (mass x mean per-rollout optimum), "
     "if synthesis.reference is available",
     "optimality_ratio": "sum of achieved / sum of reference values on the same initial states",

@@ -12,8 +12,14 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 import synthesis.chain.linalg as linalg
+from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
+from estimation.bootstrap import bootstrap_dataset
+from estimation.edmd import GeneratorEDMD
+from estimation.model import OperatorModel
 from estimation.operators import double_integrator, single_integrator
+from sim.collect import collect
+from sim.noise import NoiseModel
 from synthesis.chain.build import build_chain
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.iteration import greedy, policy_iteration
@@ -92,3 +98,36 @@ def test_controls_value_is_the_policy_value_on_its_own_chain():
     pi = policy_iteration(chain)
     got = controls_value(chain, chain.controls(pi.policy))
     assert got == pytest.approx(pi.evaluation.value, rel=1e-10)
+
+
+@pytest.fixture(scope="module")
+def noisy_velocity(tmp_path_factory):
+    """The velocity robot with xdot sensor noise (the residuals of x' = u are the noise)."""
+    path = tmp_path_factory.mktemp("chainboot") / "noisy.zarr"
+    collect(path, "velocity", n_episodes=840, n_steps=20, seed=3, progress=False,
+            noise=NoiseModel.build(2, 2, xdot_std=0.1))
+    return TrajectoryDataset.open(path)
+
+
+def test_objective_interval_shrinks_like_one_over_sqrt_episodes(noisy_velocity):
+    """The bootstrap spread of the predicted objective falls like E^-1/2: from E = 200 to 800
+    episodes (4x) the replicates' standard deviation halves. Each standard deviation has a
+    relative Monte-Carlo error of about 1 / sqrt(2 (B - 1)) = 0.11 (B = 40), so the ratio is
+    1/2 within 3 sqrt(2) x 0.11 = 0.48 of its value."""
+    p = suite("example2-narrow")
+    grid = CellGrid.from_cells(p.box, 32)
+    spreads, values = [], []
+    for E in (200, 800):
+        eps = np.arange(E)
+        est = GeneratorEDMD("legendre:2").fit_dataset(noisy_velocity, episodes=eps)
+        boot = bootstrap_dataset(est, noisy_velocity, 40, seed=E, episodes=eps)
+        ops = OperatorModel.from_estimator(est).operators("fields")
+        res = synthesize_chain(p, ops, cells=32,
+                               replicates=[boot.operators(b) for b in range(40)])
+        assert res.grid == grid and res.interval is not None
+        assert res.interval.lo <= res.interval.hi
+        spreads.append(res.interval.to_dict()["std"])
+        values.append(res.objective_predicted)
+        assert res.controller.info["objective_interval"]["replicates"] == 40
+    ratio = spreads[1] / spreads[0]
+    assert abs(ratio - 0.5) <= 0.48 * 0.5, (ratio, spreads)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from densnav.benchmark.registry import SuiteSettings
-from densnav.evaluation import evaluate
+from densnav.evaluation import evaluate, interval_metrics
 from densnav.metrics import compute_metrics, trajectory_objective
 from densnav_data.errors import DensnavError
 from synthesis.actuation import analytic_operators
@@ -63,6 +63,7 @@ def _evaluate_rk4(problem: Any, policy: Any, X0: np.ndarray, s: SuiteSettings,
     U = np.stack([policy(X[:, k], float(t[k])) for k in range(n_steps)], axis=1)
     ro = _Rollouts(t, X, U, s.control_dt, s.control_dt, 1, time.perf_counter() - t0)
     metrics, _ = compute_metrics(problem, ro, objective_predicted=predicted, seed=s.seed)
+    metrics |= interval_metrics(policy, metrics["objective_mc"])
     return Evaluation(per_rollout=_per_rollout(problem, t, X), metrics=metrics, X=X)
 
 

@@ -27,7 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from densnav.benchmark.registry import BenchContext, MethodBuilder, MethodOutcome, register_method
+from densnav.benchmark.registry import (
+    DEFAULT_DATASET,
+    BenchContext,
+    MethodBuilder,
+    MethodOutcome,
+    register_method,
+)
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from estimation.edmd import GeneratorEDMD
@@ -123,14 +129,26 @@ def _paper_data(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcom
     return out
 
 
+#: the shipped dataset and fit dictionary of the robots other than the default velocity robot
+#: (drift fitted; datasets/README.md measures the fits): used when the suite runs on the
+#: default dataset
+ROBOT_DATASETS = {"force": ("force-robot.zarr", "legendre:3"),
+                  "flow": ("flow-robot.zarr", "legendre:12")}
+
+
 def data_operators(problem: Any, ctx: BenchContext,
                     opts: dict[str, Any]) -> tuple[Any, str]:
     """Fitted operators of the shipped dataset for ``problem`` (the fit every data-driven
     method shares), or ``(None, "n/a: <reason>")`` when the dataset does not fit the problem."""
     dataset = opts.pop("dataset", ctx.settings.dataset)
+    dictionary, fit_drift = "legendre:8", False
+    shipped = ROBOT_DATASETS.get(str(problem.robot))
+    if shipped is not None and Path(dataset) == Path(DEFAULT_DATASET):
+        name, dictionary = shipped
+        dataset, fit_drift = str(Path(DEFAULT_DATASET).parent / name), True
     if not Path(dataset).exists():
         return None, f"n/a: dataset {dataset} not found"
-    ops, _, robot = fitted_operators(dataset, ctx)
+    ops, _, robot = fitted_operators(dataset, ctx, dictionary=dictionary, fit_drift=fit_drift)
     if int(ops.n_dims) != problem.box.n or (robot and robot != problem.robot):
         return None, (f"n/a: dataset robot {robot!r} (n={ops.n_dims}) is not the problem's robot "
                       f"{problem.robot!r} (n={problem.box.n})")

@@ -38,6 +38,9 @@ def _cell(row: dict[str, Any], key: str, fmt: str | None) -> str:
     if value is None:
         return "-"
     text = fmt.format(value)
+    if key == "objective_predicted" and row.get("objective_predicted_interval"):
+        lo, hi = row["objective_predicted_interval"]
+        text += f" [{lo:.4g}, {hi:.4g}]"
     if key == "optimality_ratio" and _hard_violation(row):
         text += " (unsafe)"
     return text

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from densnav_data.errors import DensnavError
-from estimation.model import load_operators
+from estimation.model import OperatorModel, load_operators
 from synthesis import NavigationProblem, synthesize
 from synthesis.chain.solve import SOLVERS as CHAIN_SOLVERS
 from synthesis.methods import SYNTHESIS_METHODS, method_of
@@ -77,6 +77,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="fields", choices=("fields", "projected"),
                    help="how an operator-model file gives the operators (default fields; the "
                         "chain method needs fields)")
+    p.add_argument("--no-interval", action="store_true",
+                   help="chain: skip the bootstrap interval of the predicted objective (by "
+                        "default computed when the model file holds bootstrap replicates, "
+                        "densnav fit --bootstrap B: one chain build and solve per replicate)")
     p.add_argument("--json", action="store_true",
                    help="print the result summary as one JSON object")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -113,8 +117,19 @@ def describe(result: Any, method: str) -> str:
                 f"upper bound {s['objective_upper_bound']:.4g}")
     else:
         what = f"{s['n_variables']} variables, {s['n_constraints']} constraints"
-    return (f"status {result.status}, predicted objective {result.objective_predicted:.6g} "
+    interval = getattr(result, "interval", None)
+    band = "" if interval is None else f" {interval.text()}"
+    return (f"status {result.status}, predicted objective {result.objective_predicted:.6g}{band} "
             f"({what}; {result.solve_seconds:.2f} s)")
+
+
+def replicates_of(model: str, mode: str) -> list[Any] | None:
+    """The bootstrap replicates' operators of an operator-model file (None for an analytic
+    model or a model fitted without ``--bootstrap``)."""
+    if model.startswith("analytic:") or mode != "fields":
+        return None
+    fitted = OperatorModel.load(model)
+    return fitted.replicate_operators() if fitted.bootstrap is not None else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,6 +141,10 @@ def run(args: argparse.Namespace) -> int:
     method = method_of(problem, args.method)
     options = method_options(args, method)
     operators = load_operators(args.model, args.mode)
+    if method == "chain" and not args.no_interval:
+        replicates = replicates_of(args.model, args.mode)
+        if replicates:
+            options["replicates"] = replicates
     result = synthesize(problem, operators, method=method, **options)
     result.controller.info["model"] = args.model
     result.controller.save(out, overwrite=args.overwrite)
