@@ -12,6 +12,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 import synthesis.chain.linalg as linalg
+from densnav.evaluation import evaluate
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from estimation.bootstrap import bootstrap_dataset
@@ -131,3 +132,19 @@ def test_objective_interval_shrinks_like_one_over_sqrt_episodes(noisy_velocity):
         assert res.controller.info["objective_interval"]["replicates"] == 40
     ratio = spreads[1] / spreads[0]
     assert abs(ratio - 0.5) <= 0.48 * 0.5, (ratio, spreads)
+
+
+def test_force_robot_never_enters_the_hard_pillar_in_mujoco():
+    """The 4-D chain's held feedback on the force robot (inertia: it cannot stop on the spot)
+    in MuJoCo at the robot's own physics timestep, from samples of delta_0: no rollout enters
+    the pillar (the grid is coarse, 10^2 x 9^2 cells: safety does not depend on resolution)."""
+    p = suite("force-pillar")
+    res = synthesize_chain(p, double_integrator(2, damping=1.0, mass=1.0),
+                           cells=(10, 10, 9, 9))
+    ev = evaluate(p, res.controller, n_rollouts=24, horizon=20.0, progress=False,
+                  reference_rollouts=0)
+    assert ev.metrics["physics_timestep"] == pytest.approx(0.005)
+    assert ev.metrics["unsafe_entry_fraction"] == 0.0
+    X = ev.rollouts.X
+    pillar = p.unsafe[0]
+    assert not np.any(pillar.contains(X.reshape(-1, 4)))

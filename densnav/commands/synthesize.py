@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "chain)")
     p.add_argument("--cells", type=int, nargs="+", default=None, metavar="N",
                    help="chain: cells per axis, one number or one per axis (default: the "
-                        "problem's [synthesis] cells, else 128 in 2-D, 20 in 4-D)")
+                        "problem's [synthesis] cells, else 128 in 2-D, 21 in 4-D)")
     p.add_argument("--interpolation", default=None, choices=("multilinear", "cell"),
                    help="chain: how the controller reads the per-cell controls (default "
                         "multilinear)")

@@ -14,8 +14,10 @@ solutions for nonnegative right-hand sides.
   by descending value of the previous policy (``hint``), since the chain mostly moves up its
   value function. The incomplete factors (:data:`ILU_DROP_TOL`) precondition BiCGSTAB, which
   starts from the previous value function when one is given and must reach the relative
-  residual :data:`ITERATIVE_RTOL`, checked on the true residual; a failure raises. The solves
-  are then exact to that residual (the policy-iteration and LP agreement tests hold).
+  residual :data:`ITERATIVE_RTOL`, checked on the true residual; if it breaks down, restarted
+  GMRES with the same preconditioner continues from its iterate; a failure of both raises.
+  The solves are then exact to that residual (the policy-iteration and LP agreement tests
+  hold).
 
 The method depends only on the system's size and dimension (:func:`use_direct`), never on time.
 See ``docs/markov-chain.md`` for the measurements behind the choice.
@@ -37,9 +39,18 @@ DIRECT_MAX_UNKNOWNS_HIGH_DIM = 4_096
 #: relative residual the iterative solver must reach
 ITERATIVE_RTOL = 1e-11
 ITERATIVE_MAXITER = 2_000
+#: restart length of the GMRES fallback (when BiCGSTAB breaks down)
+GMRES_RESTART = 60
 #: drop tolerance and fill factor of the incomplete LU preconditioner (measured, see the docs)
 ILU_DROP_TOL = 1e-2
 ILU_FILL_FACTOR = 10.0
+
+
+def _residual(M: sp.csr_matrix, x: np.ndarray, rhs: np.ndarray) -> float:
+    """Relative residual ``|M x - rhs| / |rhs|`` (inf for a non-finite x)."""
+    if not np.all(np.isfinite(x)):
+        return float("inf")
+    return float(np.linalg.norm(M @ x - rhs) / max(np.linalg.norm(rhs), 1e-300))
 
 
 def use_direct(n_unknowns: int, n_dims: int) -> bool:
@@ -115,7 +126,14 @@ class ChainSolver:
         x, info = spla.bicgstab(M, rhs, x0=None if x0 is None else np.asarray(x0, float)[p],
                                 rtol=ITERATIVE_RTOL, atol=0.0, maxiter=ITERATIVE_MAXITER,
                                 M=prec, callback=tick)
-        res = np.linalg.norm(M @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
+        res = _residual(M, x, rhs)
+        if info != 0 or not res <= 1e3 * ITERATIVE_RTOL:
+            # BiCGSTAB can break down (a vanishing inner product); restarted GMRES cannot
+            start = x if np.all(np.isfinite(x)) else None
+            x, info = spla.gmres(M, rhs, x0=start, rtol=ITERATIVE_RTOL, atol=0.0,
+                                 restart=GMRES_RESTART, maxiter=ITERATIVE_MAXITER, M=prec,
+                                 callback=tick, callback_type="pr_norm")
+            res = _residual(M, x, rhs)
         if info != 0 or not np.isfinite(res) or res > 1e3 * ITERATIVE_RTOL:
             what = "occupancy" if trans else "value"
             raise DensnavError(f"chain: the iterative {what} solve did not converge (relative "

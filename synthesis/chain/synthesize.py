@@ -30,7 +30,7 @@ from synthesis.chain.uncertainty import ObjectiveInterval, objective_interval
 from synthesis.chain.verify import MAX_ROUNDS, next_bounds, satisfied, simulate_occupations
 
 #: default cells per axis by state dimension (measured: see docs/markov-chain.md)
-DEFAULT_CELLS = {1: 512, 2: 128, 3: 40, 4: 20}
+DEFAULT_CELLS = {1: 512, 2: 128, 3: 40, 4: 21}
 DEFAULT_CELLS_HIGH_DIM = 10
 #: default limit on the estimated peak memory of one synthesis (bytes)
 MEMORY_LIMIT = 4 * 2**30
@@ -39,6 +39,9 @@ MEMORY_LIMIT = 4 * 2**30
 BYTES_PER_CELL_BASE = 600
 BYTES_PER_CELL_PER_INPUT = 450
 BYTES_PER_CELL_CONSTRAINED = 900
+#: more per cell on grids of 3 and more dimensions (the flow-ordered copy of the operator and its
+#: incomplete factors, the lookahead's fields; measured 4-D peak RSS: 722 MB at 20^4 cells)
+BYTES_PER_CELL_HIGH_DIM = 2_500
 DEFAULT_INTERPOLATION = "multilinear"
 
 
@@ -50,7 +53,8 @@ def default_cells(n_dims: int) -> int:
 def estimate_bytes(grid: CellGrid, n_inputs: int, constrained: bool) -> int:
     """Estimated peak memory of synthesising on ``grid`` (see :data:`BYTES_PER_CELL_BASE`)."""
     per = (BYTES_PER_CELL_BASE + BYTES_PER_CELL_PER_INPUT * n_inputs * max(1, grid.n_dims // 2)
-           + (BYTES_PER_CELL_CONSTRAINED if constrained else 0))
+           + (BYTES_PER_CELL_CONSTRAINED if constrained else 0)
+           + (BYTES_PER_CELL_HIGH_DIM if grid.n_dims >= 3 else 0))
     return int(grid.n_cells * per)
 
 
