@@ -102,3 +102,27 @@ def test_operator_model_file(tmp_path, capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["objective_predicted"] > 233.0 and s["model"] == str(model)
     assert load_policy(out).info["model"] == str(model)
+
+
+def test_bootstrap_interval_beside_the_prediction(tmp_path, capsys):
+    """A model fitted with --bootstrap B: densnav synthesize prints the 95 % interval of the
+    predicted objective beside it (and records it); --no-interval skips it."""
+    data = Path(__file__).resolve().parents[1] / "datasets" / "velocity-robot.zarr"
+    model = tmp_path / "boot.npz"
+    assert main(["fit", str(data), "--dictionary", "legendre:2", "--bootstrap", "8", "--out",
+                 str(model), "--quiet"]) == 0
+    capsys.readouterr()
+    narrow = PROBLEMS / "suite" / "example2-narrow.toml"
+    out = tmp_path / "c.npz"
+    args = ["synthesize", "--problem", str(narrow), "--model", str(model), "--out", str(out),
+            "--cells", "32"]
+    assert main(args) == 0
+    line = capsys.readouterr().out
+    assert "predicted objective" in line and "(95 %, 8 replicates)" in line
+    assert main(args + ["--overwrite", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    iv = s["objective_interval"]
+    assert iv["replicates"] == 8 and iv["lo"] <= iv["hi"]
+    assert load_policy(out).info["objective_interval"] == iv
+    assert main(args + ["--overwrite", "--json", "--no-interval"]) == 0
+    assert json.loads(capsys.readouterr().out)["objective_interval"] is None
