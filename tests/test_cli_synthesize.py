@@ -118,7 +118,7 @@ def test_bootstrap_interval_beside_the_prediction(tmp_path, capsys):
             "--cells", "32"]
     assert main(args) == 0
     line = capsys.readouterr().out
-    assert "predicted objective" in line and "(95 %, 8 replicates)" in line
+    assert "predicted objective" in line and "(95 %, 8 replicates, grid +- " in line
     assert main(args + ["--overwrite", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     iv = s["objective_interval"]

@@ -122,6 +122,18 @@ def _fields_of(operators: Any, problem: Any) -> Callable[[np.ndarray], np.ndarra
     return fields
 
 
+def refinement_change(solution: ChainSolution) -> float | None:
+    """``|J_h - J_2h|`` over the last refinement of the coarse-to-fine solve (None without a
+    level at half the resolution): the grid term of the objective's interval."""
+    levels = [lv for lv in solution.levels if lv.method == "policy-iteration"]
+    if len(levels) < 2:
+        return None
+    fine, coarse = levels[-1], levels[-2]
+    if any(f != 2 * c for f, c in zip(fine.shape, coarse.shape, strict=True)):
+        return None
+    return abs(fine.value - coarse.value)
+
+
 def escape_policy(chain: ControlledChain, policy: Policy, V: np.ndarray) -> Policy:
     """``policy`` on viable cells; on blocked cells the greedy step out of the blocked region."""
     out = greedy(chain, V)
@@ -214,6 +226,9 @@ def synthesize_chain(
         interval = objective_interval(
             build_for, [_fields_of(r, problem) for r in replicates],
             chain.controls(solution.policy), hint=solution.evaluation.V, progress=progress)
+        error = refinement_change(solution)
+        if error is not None:
+            interval = interval.with_grid_error(error)
         controller.info["objective_interval"] = interval.to_dict()
     seconds = time.perf_counter() - t0
     return ChainResult("optimal", solution.evaluation.value, controller, solution,

@@ -11,8 +11,13 @@ A control u in cell i is represented on replicate b's chain by the two atoms of 
 bracketing u, weighted so their mean is u: the rates are linear in u between consecutive atoms
 (:mod:`synthesis.chain.rates`), so the mixture has exactly the rates of u.
 
-The interval covers the fit's sampling error only. The grid's discretisation error is the
-same for every replicate and is not in it (``docs/markov-chain.md`` measures both).
+The bootstrap covers the fit's sampling error only; the grid's discretisation error is the
+same for every replicate. When the coarse-to-fine solve has a level at half the resolution,
+the interval is widened on both sides by the change of the value over that last refinement,
+``|J_h - J_2h|``: if the error falls like ``C h^p`` with ``p >= 1`` (the scheme is first order
+at worst), ``|J_h - J_2h| = C h^p (2^p - 1) >= |J_h - J|``. Without such a level the interval
+is the bootstrap's alone and says so (``grid_error`` None). ``docs/markov-chain.md`` measures
+both parts.
 """
 
 from __future__ import annotations
@@ -40,16 +45,25 @@ class ObjectiveInterval:
     hi: float
     values: np.ndarray  # (B,) the nominal policy's value on each replicate's chain
     coverage: float = COVERAGE
+    grid_error: float | None = None  # |J_h - J_2h| added on both sides (None: not known)
+
+    def with_grid_error(self, error: float) -> ObjectiveInterval:
+        """The interval widened by ``error`` on both sides (see the module docstring)."""
+        e = abs(float(error))
+        return ObjectiveInterval(self.lo - e, self.hi + e, self.values, self.coverage, e)
 
     def to_dict(self) -> dict[str, Any]:
         return {"lo": self.lo, "hi": self.hi, "coverage": self.coverage,
                 "replicates": int(self.values.size),
-                "std": float(self.values.std(ddof=1)) if self.values.size > 1 else 0.0}
+                "std": float(self.values.std(ddof=1)) if self.values.size > 1 else 0.0,
+                "grid_error": self.grid_error}
 
     def text(self) -> str:
-        """``[lo, hi] (95 %, B replicates)``."""
+        """``[lo, hi] (95 %, B replicates[, grid +- e])``."""
+        grid = ("no grid term" if self.grid_error is None
+                else f"grid +- {self.grid_error:.2g}")
         return (f"[{self.lo:.6g}, {self.hi:.6g}] ({100 * self.coverage:.0f} %, "
-                f"{self.values.size} replicates)")
+                f"{self.values.size} replicates, {grid})")
 
 
 def atom_weights(inp: InputRates, u: np.ndarray) -> np.ndarray:
