@@ -189,5 +189,5 @@ def test_controller_artifact_round_trip(tmp_path):
 
 def test_vector_fields_with_nan_are_refused():
     ops = VectorFieldOperators(lambda X: np.full((X.shape[0], 3, 2), np.nan), 2, 2, name="bad")
-    with pytest.raises(DensnavError, match="NaN or Inf at the cell faces"):
+    with pytest.raises(DensnavError, match="NaN or Inf at the cell (faces|centres)"):
         synthesize_chain(suite("u-trap"), ops, cells=16)

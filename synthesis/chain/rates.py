@@ -11,19 +11,19 @@ method for the generator). The velocity along axis d is split into
   (``c+ u_j^+ + c- u_j^-``): monotone and consistent, with numerical diffusion only where
   minor fields are not zero (a fitted model's small cross terms).
 
-Axes no input moves get fixed drift rates, from the drift at the cell centre (Kushner and
-Dupuis's upwind rule, ``r = (side * f_0d(centre))^+ / h_d``) rather than its face average: for
-a mechanical system (``q' = v``) the face average of ``v^+`` over a cell around ``v = 0`` is
-``h_v / 8 > 0``, so a robot at rest would leak out of its cell at ``h_v / (8 h_q)`` per second
-and the chain could never park (measured on ``force-example2`` at 18^2 x 19^2 cells: the
-chain's value 6 % below the achieved one, the parked mass spread over the neighbours); at the
-centre the rate is exactly 0 in the cell centred on ``v = 0``. On a face where the drift (or
-the principal input field) changes sign, the face is split at its Gauss points so each part is
-upwinded on its own; elsewhere the face average is used. The rates are then separable in the
-inputs and piecewise linear in each u_j, with kinks at 0 and where a principal part vanishes:
-these values, with ``+-u_max``, are each input's **atoms**. Mixtures of atoms per input reach
-every rate vector any control in the box reaches (and their convex hull), so the occupancy LP
-over atom weights is exact for the chain.
+Axes no input moves get fixed drift rates (and the inputs' minor rates along them) from the
+fields at the cell centre (Kushner and Dupuis's upwind rule, ``r = (side * f_0d(centre))^+ /
+h_d``) rather than its face average: for a mechanical system (``q' = v``) the face average of
+``v^+`` over a cell around ``v = 0`` is ``h_v / 8 > 0``, so a robot at rest would leak out of
+its cell at ``h_v / (8 h_q)`` per second and the chain could never park (measured on ``force-
+example2`` at 18^2 x 19^2 cells: the chain's value 6 % below the achieved one, the parked mass
+spread over the neighbours); at the centre the rate is exactly 0 in the cell centred on ``v =
+0``. On a face where the drift (or the principal input field) changes sign, the face is split
+at its Gauss points so each part is upwinded on its own; elsewhere the face average is used.
+The rates are then separable in the inputs and piecewise linear in each u_j, with kinks at 0
+and where a principal part vanishes: these values, with ``+-u_max``, are each input's
+**atoms**. Mixtures of atoms per input reach every rate vector any control in the box reaches
+(and their convex hull), so the occupancy LP over atom weights is exact for the chain.
 See ``docs/markov-chain.md``.
 """
 
@@ -144,15 +144,17 @@ def _face_fields(fields: FieldsFn, grid: CellGrid, d: int, side: int, nodes: int
     return A, B, w
 
 
-def _centre_drift(fields: FieldsFn, grid: CellGrid, d: int, m: int, n: int) -> np.ndarray:
-    """(N,) the drift's component d at the cell centres."""
-    out = np.empty(grid.n_cells)
+def _centre_fields(fields: FieldsFn, grid: CellGrid, m: int, n: int) -> np.ndarray:
+    """(N, m + 1, n) the fields at the cell centres."""
+    out = np.empty((grid.n_cells, m + 1, n))
     for cells in grid.chunks(1):
         F = np.asarray(fields(grid.centres(cells)), dtype=float)
-        if F.shape != (cells.size, m + 1, n) or not np.all(np.isfinite(F)):
-            raise DensnavError(f"vector fields: expected finite values of shape "
-                               f"({cells.size}, {m + 1}, {n}) at the cell centres, got {F.shape}")
-        out[cells] = F[:, 0, d]
+        if F.shape != (cells.size, m + 1, n):
+            raise DensnavError(f"vector fields: expected shape ({cells.size}, {m + 1}, {n}) at "
+                               f"the cell centres, got {F.shape}")
+        if not np.all(np.isfinite(F)):
+            raise DensnavError("vector fields: NaN or Inf at the cell centres")
+        out[cells] = F
     return out
 
 
@@ -234,22 +236,24 @@ def upwind_rates(fields: FieldsFn, grid: CellGrid, u_max: np.ndarray, *, n_input
     princ: dict[int, list[tuple[int, np.ndarray, np.ndarray, np.ndarray, float]]] = {
         j: [] for j in range(m)}
     n_split = 0
+    centre = _centre_fields(fields, grid, m, n) if None in principal else None
     for d in range(n):
         J = principal[d]
-        centre = None
+        h = float(grid.h[d])
         for side in (1, -1):
             s = slot(d, side)
+            if J is None:  # every rate along d from the fields at the cell centre
+                assert centre is not None
+                fixed[:, s] = np.maximum(side * centre[:, 0, d], 0.0) / h
+                minor[:, 0, :, s] = np.maximum(side * centre[:, 1:, d], 0.0).T / h
+                minor[:, 1, :, s] = np.maximum(-side * centre[:, 1:, d], 0.0).T / h
+                continue
             A, B, w = _face_fields(fields, grid, d, side, face_nodes, m, n)
-            h = float(grid.h[d])
             for j in range(m):
                 if j == J:
                     continue
                 minor[j, 0, :, s] = np.maximum(B[:, :, j], 0.0) @ w / h
                 minor[j, 1, :, s] = np.maximum(-B[:, :, j], 0.0) @ w / h
-            if J is None:
-                centre = _centre_drift(fields, grid, d, m, n) if centre is None else centre
-                fixed[:, s] = np.maximum(side * centre, 0.0) / h
-                continue
             Ac, bc, W, k = _collapse_uniform_faces(A, B[:, :, J], w)
             n_split += k
             princ[J].append((s, Ac, bc, W, h))
