@@ -41,6 +41,9 @@ FieldsFn = Callable[[np.ndarray], np.ndarray]
 
 #: relative size under which a field component, a rate or a breakpoint gap counts as zero
 RATE_TOL = 1e-12
+#: an input is principal for an axis only if its field component there (RMS) is at least this
+#: fraction of the largest input component; weaker components are upwinded as minor parts
+PRINCIPAL_FRACTION = 0.1
 
 
 @dataclass
@@ -111,7 +114,10 @@ class UpwindRates:
 
 def _principal_inputs(fields: FieldsFn, grid: CellGrid, m: int) -> list[int | None]:
     """Per axis d the input j whose field component f_jd is largest (RMS over the cell
-    centres); None when every input's component is zero."""
+    centres); None when no input's component reaches :data:`PRINCIPAL_FRACTION` of the
+    largest component of any input on any axis (a fitted force robot's input fields have
+    noise-level components along the positions: taken as principal there, they would carry
+    the positions' drift ``v`` through the box faces under every control)."""
     X = grid.centres(np.linspace(0, grid.n_cells - 1, min(grid.n_cells, 4096)).astype(int))
     F = np.asarray(fields(X), dtype=float)
     rms = np.sqrt(np.mean(F[:, 1:, :] ** 2, axis=0))  # (m, n)
@@ -119,7 +125,7 @@ def _principal_inputs(fields: FieldsFn, grid: CellGrid, m: int) -> list[int | No
     out: list[int | None] = []
     for d in range(grid.n_dims):
         j = int(np.argmax(rms[:, d])) if m else 0
-        out.append(j if m and rms[j, d] > RATE_TOL * max(scale, 1.0) else None)
+        out.append(j if m and rms[j, d] > PRINCIPAL_FRACTION * scale else None)
     return out
 
 
