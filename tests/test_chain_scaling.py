@@ -148,3 +148,14 @@ def test_force_robot_never_enters_the_hard_pillar_in_mujoco():
     X = ev.rollouts.X
     pillar = p.unsafe[0]
     assert not np.any(pillar.contains(X.reshape(-1, 4)))
+
+
+def test_4d_default_face_midpoints_are_exact_for_linear_fields():
+    """In 4-D the faces are read at their midpoints (FACE_NODES_HIGH_DIM = 1): the force
+    robot's fields are linear along every face, so the chain is the 2-point rule's to
+    rounding."""
+    p = suite("force-example2")
+    ops = double_integrator(2, damping=1.0, mass=1.0)
+    two = synthesize_chain(p, ops, cells=(8, 8, 7, 7), face_nodes=2).objective_predicted
+    mid = synthesize_chain(p, ops, cells=(8, 8, 7, 7)).objective_predicted
+    assert mid == pytest.approx(two, rel=1e-12)

@@ -43,6 +43,12 @@ BYTES_PER_CELL_CONSTRAINED = 900
 #: incomplete factors, the lookahead's fields; measured 4-D peak RSS: 722 MB at 20^4 cells)
 BYTES_PER_CELL_HIGH_DIM = 2_500
 DEFAULT_INTERPOLATION = "multilinear"
+#: Gauss points per face axis by dimension (a face of a 4-D cell has 2^3 = 8 points at 2, and
+#: evaluating a fitted model there was most of a 4-D synthesis; 1 is the face's midpoint,
+#: exact for fields linear along the face, e.g. the force robot's, but it cannot split a face
+#: where a field changes sign on it)
+FACE_NODES = {1: 2, 2: 2, 3: 2}
+FACE_NODES_HIGH_DIM = 1
 
 
 def default_cells(n_dims: int) -> int:
@@ -148,7 +154,7 @@ def synthesize_chain(
     solver: str = "exact",
     interpolation: str | None = None,
     hold: float | None = None,
-    face_nodes: int = 2,
+    face_nodes: int | None = None,
     memory_limit: int = MEMORY_LIMIT,
     replicates: Sequence[Any] | None = None,
     progress: Callable[[str], None] | None = None,
@@ -174,7 +180,8 @@ def synthesize_chain(
         travel, see :func:`synthesis.chain.build.build_chain`); default the problem's
         ``[evaluation] control_dt``, else 0.1 s. 0: a continuous-time controller.
     face_nodes
-        Gauss points per face axis where a field changes sign on a face.
+        Gauss points per face axis where a field changes sign on a face (default
+        :data:`FACE_NODES` by dimension).
     memory_limit
         Refuse grids whose estimated peak memory exceeds this many bytes.
     replicates
@@ -196,6 +203,8 @@ def synthesize_chain(
             "use fewer cells")
     if hold is None:
         hold = float((problem.evaluation or {}).get("control_dt", 0.1))
+    if face_nodes is None:
+        face_nodes = FACE_NODES.get(grid.n_dims, FACE_NODES_HIGH_DIM)
     t0 = time.perf_counter()
 
     def build(g: CellGrid) -> ControlledChain:
