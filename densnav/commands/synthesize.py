@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +122,13 @@ def describe(result: Any, method: str) -> str:
     interval = getattr(result, "interval", None)
     band = "" if interval is None else f" {interval.text()}"
     return (f"status {result.status}, predicted objective {result.objective_predicted:.6g}{band} "
-            f"({what}; {result.solve_seconds:.2f} s)")
+            f"({what}; {result.solve_seconds:.2f} s, peak memory {peak_megabytes():.0f} MB)")
+
+
+def peak_megabytes() -> float:
+    """The process's peak resident memory so far (MB)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
 def replicates_of(model: str, mode: str) -> list[Any] | None:
@@ -149,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     result.controller.info["model"] = args.model
     result.controller.save(out, overwrite=args.overwrite)
     summary = result.summary() | {"method": method, "out": str(out), "problem": problem.name,
-                                  "model": args.model}
+                                  "model": args.model, "peak_memory_mb": peak_megabytes()}
     if args.json:
         print(json.dumps(summary))
     else:
