@@ -11,11 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
+import sys
 from typing import Any
 
 from densnav_data.atomic import check_output_file
 from densnav_data.errors import DensnavError
-from estimation.model import load_operators
+from estimation.model import OperatorModel, load_operators
 from synthesis import NavigationProblem, synthesize
 from synthesis.chain.solve import SOLVERS as CHAIN_SOLVERS
 from synthesis.methods import SYNTHESIS_METHODS, method_of
@@ -62,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "chain)")
     p.add_argument("--cells", type=int, nargs="+", default=None, metavar="N",
                    help="chain: cells per axis, one number or one per axis (default: the "
-                        "problem's [synthesis] cells, else 128 in 2-D, 20 in 4-D)")
+                        "problem's [synthesis] cells, else 128 in 2-D, 21 in 4-D)")
     p.add_argument("--interpolation", default=None, choices=("multilinear", "cell"),
                    help="chain: how the controller reads the per-cell controls (default "
                         "multilinear)")
@@ -81,6 +83,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default="fields", choices=("fields", "projected"),
                    help="how an operator-model file gives the operators (default fields; the "
                         "chain method needs fields)")
+    p.add_argument("--no-interval", action="store_true",
+                   help="chain: skip the bootstrap interval of the predicted objective (by "
+                        "default computed when the model file holds bootstrap replicates, "
+                        "densnav fit --bootstrap B: one chain build and solve per replicate)")
     p.add_argument("--json", action="store_true",
                    help="print the result summary as one JSON object")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -127,8 +133,25 @@ def describe(result: Any, method: str) -> str:
                 f"upper bound {s['objective_upper_bound']:.4g}")
     else:
         what = f"{s['n_variables']} variables, {s['n_constraints']} constraints"
-    return (f"status {result.status}, predicted objective {result.objective_predicted:.6g} "
-            f"({what}; {result.solve_seconds:.2f} s)")
+    interval = getattr(result, "interval", None)
+    band = "" if interval is None else f" {interval.text()}"
+    return (f"status {result.status}, predicted objective {result.objective_predicted:.6g}{band} "
+            f"({what}; {result.solve_seconds:.2f} s, peak memory {peak_megabytes():.0f} MB)")
+
+
+def peak_megabytes() -> float:
+    """The process's peak resident memory so far (MB)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+def replicates_of(model: str, mode: str) -> list[Any] | None:
+    """The bootstrap replicates' operators of an operator-model file (None for an analytic
+    model or a model fitted without ``--bootstrap``)."""
+    if model.startswith("analytic:") or mode != "fields":
+        return None
+    fitted = OperatorModel.load(model)
+    return fitted.replicate_operators() if fitted.bootstrap is not None else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,11 +167,15 @@ def run(args: argparse.Namespace) -> int:
     method = method_of(problem, args.method)
     options = method_options(args, method)
     operators = load_operators(args.model, args.mode)
+    if method == "chain" and not args.no_interval:
+        replicates = replicates_of(args.model, args.mode)
+        if replicates:
+            options["replicates"] = replicates
     result = synthesize(problem, operators, method=method, **options)
     result.controller.info["model"] = args.model
     result.controller.save(out, overwrite=args.overwrite)
     summary = result.summary() | {"method": method, "out": str(out), "problem": problem.name,
-                                  "model": args.model}
+                                  "model": args.model, "peak_memory_mb": peak_megabytes()}
     if args.json:
         print(json.dumps(summary))
     else:

@@ -26,10 +26,11 @@ from synthesis.chain.grid import CellGrid
 from synthesis.chain.iteration import filled_values, greedy
 from synthesis.chain.lookahead import MAX_LANDING, Lookahead, lookahead_zone
 from synthesis.chain.solve import SOLVERS, ChainSolution, solve_chain, solve_occupation_constrained
+from synthesis.chain.uncertainty import ObjectiveInterval, objective_interval
 from synthesis.chain.verify import MAX_ROUNDS, next_bounds, satisfied, simulate_occupations
 
 #: default cells per axis by state dimension (measured: see docs/markov-chain.md)
-DEFAULT_CELLS = {1: 512, 2: 128, 3: 40, 4: 20}
+DEFAULT_CELLS = {1: 512, 2: 128, 3: 40, 4: 21}
 DEFAULT_CELLS_HIGH_DIM = 10
 #: default limit on the estimated peak memory of one synthesis (bytes)
 MEMORY_LIMIT = 4 * 2**30
@@ -38,7 +39,16 @@ MEMORY_LIMIT = 4 * 2**30
 BYTES_PER_CELL_BASE = 600
 BYTES_PER_CELL_PER_INPUT = 450
 BYTES_PER_CELL_CONSTRAINED = 900
+#: more per cell on grids of 3 and more dimensions (the flow-ordered copy of the operator and its
+#: incomplete factors, the lookahead's fields; measured 4-D peak RSS: 722 MB at 20^4 cells)
+BYTES_PER_CELL_HIGH_DIM = 2_500
 DEFAULT_INTERPOLATION = "multilinear"
+#: Gauss points per face axis by dimension (a face of a 4-D cell has 2^3 = 8 points at 2, and
+#: evaluating a fitted model there was most of a 4-D synthesis; 1 is the face's midpoint,
+#: exact for fields linear along the face, e.g. the force robot's, but it cannot split a face
+#: where a field changes sign on it)
+FACE_NODES = {1: 2, 2: 2, 3: 2}
+FACE_NODES_HIGH_DIM = 1
 
 
 def default_cells(n_dims: int) -> int:
@@ -49,7 +59,8 @@ def default_cells(n_dims: int) -> int:
 def estimate_bytes(grid: CellGrid, n_inputs: int, constrained: bool) -> int:
     """Estimated peak memory of synthesising on ``grid`` (see :data:`BYTES_PER_CELL_BASE`)."""
     per = (BYTES_PER_CELL_BASE + BYTES_PER_CELL_PER_INPUT * n_inputs * max(1, grid.n_dims // 2)
-           + (BYTES_PER_CELL_CONSTRAINED if constrained else 0))
+           + (BYTES_PER_CELL_CONSTRAINED if constrained else 0)
+           + (BYTES_PER_CELL_HIGH_DIM if grid.n_dims >= 3 else 0))
     return int(grid.n_cells * per)
 
 
@@ -65,6 +76,7 @@ class ChainResult:
     build_seconds: float
     solve_seconds: float
     notes: list[str] = field(default_factory=list)
+    interval: ObjectiveInterval | None = None
 
     @property
     def grid(self) -> CellGrid:
@@ -90,6 +102,7 @@ class ChainResult:
             "multipliers": self.solution.multipliers,
             "interpolation": self.controller.interpolation,
             "solve_seconds": round(self.solve_seconds, 4),
+            "objective_interval": None if self.interval is None else self.interval.to_dict(),
             "notes": self.notes,
         }
 
@@ -115,6 +128,18 @@ def _fields_of(operators: Any, problem: Any) -> Callable[[np.ndarray], np.ndarra
     return fields
 
 
+def refinement_change(solution: ChainSolution) -> float | None:
+    """``|J_h - J_2h|`` over the last refinement of the coarse-to-fine solve (None without a
+    level at half the resolution): the grid term of the objective's interval."""
+    levels = [lv for lv in solution.levels if lv.method == "policy-iteration"]
+    if len(levels) < 2:
+        return None
+    fine, coarse = levels[-1], levels[-2]
+    if any(f != 2 * c for f, c in zip(fine.shape, coarse.shape, strict=True)):
+        return None
+    return abs(fine.value - coarse.value)
+
+
 def escape_policy(chain: ControlledChain, policy: Policy, V: np.ndarray) -> Policy:
     """``policy`` on viable cells; on blocked cells the greedy step out of the blocked region."""
     out = greedy(chain, V)
@@ -129,8 +154,9 @@ def synthesize_chain(
     solver: str = "exact",
     interpolation: str | None = None,
     hold: float | None = None,
-    face_nodes: int = 2,
+    face_nodes: int | None = None,
     memory_limit: int = MEMORY_LIMIT,
+    replicates: Sequence[Any] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> ChainResult:
     """Solve ``problem``'s chain program exactly and recover the feedback.
@@ -154,9 +180,13 @@ def synthesize_chain(
         travel, see :func:`synthesis.chain.build.build_chain`); default the problem's
         ``[evaluation] control_dt``, else 0.1 s. 0: a continuous-time controller.
     face_nodes
-        Gauss points per face axis where a field changes sign on a face.
+        Gauss points per face axis where a field changes sign on a face (default
+        :data:`FACE_NODES` by dimension).
     memory_limit
         Refuse grids whose estimated peak memory exceeds this many bytes.
+    replicates
+        Bootstrap replicates of the fit (operators like ``operators``): the predicted
+        objective then gets a confidence interval (:mod:`synthesis.chain.uncertainty`).
     progress
         Called with a short message as each level starts.
     """
@@ -173,6 +203,8 @@ def synthesize_chain(
             "use fewer cells")
     if hold is None:
         hold = float((problem.evaluation or {}).get("control_dt", 0.1))
+    if face_nodes is None:
+        face_nodes = FACE_NODES.get(grid.n_dims, FACE_NODES_HIGH_DIM)
     t0 = time.perf_counter()
 
     def build(g: CellGrid) -> ControlledChain:
@@ -192,9 +224,24 @@ def synthesize_chain(
                          f"{last['simulated']} still exceeds gamma after "
                          f"{len(checks)} rounds of tightening")
     controller.info["held_checks"] = checks
+    interval = None
+    if replicates:
+        chain = solution.chain
+
+        def build_for(f: Callable[[np.ndarray], np.ndarray]) -> ControlledChain:
+            return build_chain(problem, f, chain.grid, n_inputs=m, face_nodes=face_nodes,
+                               hold=hold)
+
+        interval = objective_interval(
+            build_for, [_fields_of(r, problem) for r in replicates],
+            chain.controls(solution.policy), hint=solution.evaluation.V, progress=progress)
+        error = refinement_change(solution)
+        if error is not None:
+            interval = interval.with_grid_error(error)
+        controller.info["objective_interval"] = interval.to_dict()
     seconds = time.perf_counter() - t0
     return ChainResult("optimal", solution.evaluation.value, controller, solution,
-                       solution.chain.upper_bound(), 0.0, seconds, notes)
+                       solution.chain.upper_bound(), 0.0, seconds, notes, interval)
 
 
 def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainSolution,
