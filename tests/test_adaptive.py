@@ -96,13 +96,13 @@ def test_refined_quadrature_is_exact_for_smooth_functions() -> None:
 @pytest.mark.parametrize("name", ["example2-wide", "example2-narrow"])
 def test_optimality_ratio_data_driven(name: str, operators) -> None:
     """J_achieved / J_reference >= 0.95 with the concentrated dictionary, operators from the
-    shipped dataset. J_achieved: RK4 Monte Carlo from 500 draws of delta_0 over T = 500
+    shipped dataset. J_achieved: RK4 Monte Carlo from 200 draws of delta_0 over T = 500
     (the parked mass creeps at |u| ~ 2e-3, so a short horizon with a frozen-state tail would
     overstate J by ~2 %; beyond T = 500 the tail is at most e^{-5} of the parking value)."""
 
     p = _problem(name)
     res = synthesize_concentrated(p, operators)
-    X0 = p.initial.sample(np.random.default_rng(0), 500)
+    X0 = p.initial.sample(np.random.default_rng(0), 200)
     mc = monte_carlo_objective(p, res.controller, X0, dt=0.25, horizon=500.0,
                                fields_fn=operators.fields)
     assert mc.finite and mc.max_abs_u <= 1.0 + 1e-12

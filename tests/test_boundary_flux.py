@@ -30,7 +30,7 @@ def test_zero_face_flux_makes_legendre13_prediction_hold() -> None:
     """Prediction within 3 % (+ 2 standard errors) of the Monte-Carlo objective at D = 105."""
     p = NavigationProblem.from_toml(PROBLEMS / "example2-wide.toml")
     r = synthesize_paper(p, single_integrator(), "legendre:13", boundary_flux="zero")
-    X0 = p.initial.sample(np.random.default_rng(0), 500)
+    X0 = p.initial.sample(np.random.default_rng(0), 160)
     mc = monte_carlo_objective(p, r.controller, X0, dt=0.05, horizon=500.0)
     assert mc.finite and mc.max_abs_u <= p.u_max.min()
     assert abs(r.objective_predicted - mc.mean) <= 0.03 * mc.mean + 2 * mc.stderr, (

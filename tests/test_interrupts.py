@@ -31,6 +31,15 @@ from densnav_data.dataset import TrajectoryDataset
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def python_sigint_handler():
+    """Python's own SIGINT handler for each test (an earlier test's library may have left
+    another disposition, e.g. SIG_IGN, which a subprocess would also inherit)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _sigint_before(monkeypatch, module, name: str) -> None:
     """Replace ``module.name`` by a function that, on its first call, sends SIGINT to this
     process, then calls the original (which the KeyboardInterrupt normally pre-empts)."""
