@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 from densnav_data.errors import DensnavError
+from synthesis.chain.build import one_discount
 from synthesis.chain.synthesize import synthesize_chain
 from synthesis.clock.synthesize import synthesize_clock
 from synthesis.synthesizer import synthesize_paper
@@ -36,11 +37,12 @@ DEFAULT_METHOD = "chain"
 
 
 def needs_clock(problem: Any) -> bool:
-    """Whether only the clock program handles ``problem``: a deadline, a moving set or a weight
-    given in time (``table``, ``piecewise``)."""
+    """Whether only the clock program handles ``problem`` among densnav's exact programs: a
+    deadline, a moving set, or weights other than ``a exp(-lambda t)`` with one rate (given in
+    time, ``table`` or ``piecewise``, of order K > 1, or with several rates)."""
     return ((problem.stabilization or {}).get("kind") == "deadline"
             or any(getattr(r, "moving", False) for r in problem.unsafe)
-            or any(not getattr(t.weight, "stationary", True) for t in problem.terms))
+            or not one_discount(problem))
 
 
 def method_of(problem: Any, method: str | None = None) -> str:

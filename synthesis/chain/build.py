@@ -29,6 +29,16 @@ FRACTION_POINTS = {1: 64, 2: 16, 3: 8}
 FRACTION_POINTS_HIGH_DIM = 4
 
 
+def one_discount(problem: Any) -> bool:
+    """Whether the objective's weights are all ``a exp(-lambda t)`` with one rate lambda (what
+    the stationary chain program takes; :func:`discount_and_reward` names what is not)."""
+    weights = [t.weight for t in problem.terms]
+    if any(not getattr(w, "stationary", True) or w.order != 1 for w in weights):
+        return False
+    rates = [-float(w.F[0, 0]) for w in weights]
+    return all(abs(r - rates[0]) <= 1e-12 * max(abs(rates[0]), 1.0) for r in rates)
+
+
 def discount_and_reward(problem: Any) -> tuple[float, Any]:
     """The common rate lambda of the objective's weights and ``b(X) = sum_k a_k b_k(X)``.
 
