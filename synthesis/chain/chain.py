@@ -156,7 +156,11 @@ class ControlledChain:
 
     def operator(self, policy: Policy) -> sp.csr_matrix:
         """``lambda I - Q`` on the viable cells (rows: from, columns: to)."""
-        R = self.out_rates(policy)[self.live_cells]
+        return self.operator_of_rates(self.out_rates(policy))
+
+    def operator_of_rates(self, out_rates: np.ndarray) -> sp.csr_matrix:
+        """``lambda I - Q`` on the viable cells for (N, 2n) out-rates per face slot."""
+        R = out_rates[self.live_cells]
         nb = self.neighbours[self.live_cells]
         tgt = np.where(nb >= 0, self.position[np.maximum(nb, 0)], -1)
         keep = (R > 0) & (tgt >= 0)

@@ -107,7 +107,9 @@ class ChainResult:
         }
 
 
-def _grid(problem: Any, cells: int | Sequence[int] | None) -> CellGrid:
+def problem_grid(problem: Any, cells: int | Sequence[int] | None) -> CellGrid:
+    """The grid of ``problem``'s box: ``cells`` per axis, else its ``[synthesis] cells``, else
+    :func:`default_cells`."""
     if cells is None:
         cells = problem.synthesis.get("cells", default_cells(problem.n_dims))
     try:
@@ -116,7 +118,9 @@ def _grid(problem: Any, cells: int | Sequence[int] | None) -> CellGrid:
         raise DensnavError(f"{problem.source}: [synthesis] cells: {exc}") from exc
 
 
-def _fields_of(operators: Any, problem: Any) -> Callable[[np.ndarray], np.ndarray]:
+def fields_of(operators: Any, problem: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """``operators.fields`` checked against ``problem`` (dimension, inputs, vector fields at
+    all), as a function ``X (N, n) -> (N, m + 1, n)``."""
     name = getattr(operators, "name", type(operators).__name__)
     fields = getattr(operators, "fields", None)
     if not callable(fields):
@@ -192,9 +196,9 @@ def synthesize_chain(
     """
     if solver not in SOLVERS:
         raise DensnavError(f"chain: solver must be one of {SOLVERS}, got {solver!r}")
-    fields = _fields_of(operators, problem)
+    fields = fields_of(operators, problem)
     m = int(operators.n_inputs)
-    grid = _grid(problem, cells)
+    grid = problem_grid(problem, cells)
     need = estimate_bytes(grid, m, any(r.gamma > 0 for r in problem.unsafe))
     if need > memory_limit:
         raise DensnavError(
@@ -233,7 +237,7 @@ def synthesize_chain(
                                hold=hold)
 
         interval = objective_interval(
-            build_for, [_fields_of(r, problem) for r in replicates],
+            build_for, [fields_of(r, problem) for r in replicates],
             chain.controls(solution.policy), hint=solution.evaluation.V, progress=progress)
         error = refinement_change(solution)
         if error is not None:

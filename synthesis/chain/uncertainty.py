@@ -92,15 +92,7 @@ def controls_operator(chain: ControlledChain, U: np.ndarray) -> sp.csr_matrix:
     for j, inp in enumerate(chain.rates.inputs):
         if inp.slots.size:
             R[:, inp.slots] += np.einsum("nk,nks->ns", atom_weights(inp, U[:, j]), inp.rates)
-    R = R[chain.live_cells]
-    nb = chain.neighbours[chain.live_cells]
-    tgt = np.where(nb >= 0, chain.position[np.maximum(nb, 0)], -1)
-    keep = (R > 0) & (tgt >= 0)
-    rows = np.broadcast_to(np.arange(chain.live_cells.size)[:, None], R.shape)[keep]
-    n = chain.live_cells.size
-    Q = sp.csr_matrix((R[keep], (rows, tgt[keep])), shape=(n, n))
-    diag = chain.discount + np.where(keep, R, 0.0).sum(axis=1)
-    return (sp.diags(diag) - Q).tocsr()
+    return chain.operator_of_rates(R)
 
 
 def controls_value(chain: ControlledChain, U: np.ndarray,

@@ -37,15 +37,16 @@ import numpy as np
 
 from densnav_data.artifact import Artifact, read_artifact, write_artifact
 from densnav_data.errors import DensnavError
-from densnav_data.provenance import provenance as make_provenance
+from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
+from synthesis.feedback import FeedbackRecord
 
 KIND = "clock_chain_controller"
 #: bisections locating where a reversing control changes sign along one held period
 LANDING_BISECTIONS = 6
 
 
-class ClockChainController:
+class ClockChainController(FeedbackRecord):
     """Feedback ``u(x, t)`` (see the module docstring).
 
     Parameters
@@ -99,19 +100,11 @@ class ClockChainController:
             raise DensnavError("clock controller: needs tail controls or a deadline")
         self.tail = None if tail is None else np.asarray(tail, dtype=float)
         self.deadline = None if deadline is None else dict(deadline)
-        self.u_max_vector = np.broadcast_to(np.asarray(u_max, dtype=float).reshape(-1),
-                                            (self.n_inputs,)).copy()
-        self.u_max = (float(self.u_max_vector[0]) if np.all(self.u_max_vector ==
-                                                            self.u_max_vector[0])
-                      else self.u_max_vector)
+        self._set_record("clock controller", self.n_inputs, u_max, problem,
+                         objective_predicted, provenance, info)
         self.exact = (np.zeros(grid.n_cells, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(grid.n_cells))
         self.landing = float(landing)
-        self.problem = dict(problem or {})
-        self.objective_predicted = (None if objective_predicted is None
-                                    else float(objective_predicted))
-        self.provenance = dict(provenance or {})
-        self.info = dict(info or {})
 
     @property
     def n_dims(self) -> int:
@@ -217,17 +210,14 @@ class ClockChainController:
                 U[after] = -float(self.deadline["gain"]) * (X[after] - e)[:, :self.n_inputs]
             else:
                 U[after] = self._read(X[after], T[after], self.tail)
-        U = np.clip(U, -self.u_max_vector, self.u_max_vector)
+        U = saturate(U, self.u_max_vector)
         return U[0] if single else U
 
     # ------------------------------------------------------------------ artifact
     def save(self, path: str | os.PathLike, overwrite: bool = True) -> Path:
         """Write the controller artifact (kind ``"clock_chain_controller"``)."""
         header = {"grid": self.grid.to_dict(), "delta": self.delta, "n_steps": self.n_steps,
-                  "u_max": self.u_max_vector.tolist(), "deadline": self.deadline,
-                  "landing": self.landing,
-                  "problem": self.problem, "objective_predicted": self.objective_predicted,
-                  "provenance": self.provenance or make_provenance(), "info": self.info}
+                  "deadline": self.deadline, "landing": self.landing} | self._record_header()
         arrays = {"base": self.base, "event_steps": self.event_steps,
                   "event_cells": self.event_cells, "event_controls": self.event_controls,
                   "exact": self.exact.astype(np.uint8)}

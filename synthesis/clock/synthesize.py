@@ -30,9 +30,9 @@ from synthesis.chain.build import (
     touching_cells,
 )
 from synthesis.chain.chain import ControlledChain
-from synthesis.chain.iteration import policy_iteration
+from synthesis.chain.iteration import action_effort, policy_iteration
 from synthesis.chain.rates import upwind_rates
-from synthesis.chain.synthesize import _fields_of, _grid, synthesize_chain
+from synthesis.chain.synthesize import fields_of, problem_grid, synthesize_chain
 from synthesis.clock.controller import ClockChainController
 from synthesis.clock.deadline import Deadline, fit_multiplier, minimum_travel_time, parse_deadline
 from synthesis.clock.program import backward_sweep
@@ -179,9 +179,9 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     share many locals; splitting it would pass them all around.
     """
     t_start, cpu_start = time.perf_counter(), time.process_time()
-    fields = _fields_of(operators, problem)
+    fields = fields_of(operators, problem)
     m = int(operators.n_inputs)
-    grid = _grid(problem, cells)
+    grid = problem_grid(problem, cells)
     if hold is None:
         hold = float((problem.evaluation or {}).get("control_dt", 0.1))
     deadline = parse_deadline(problem)
@@ -202,7 +202,7 @@ def synthesize_clock(problem: Any, operators: Any, *, cells: int | Sequence[int]
     bmax = float(np.max(np.abs(B).max(axis=0) @ np.abs(W).max(axis=0).reshape(-1, 1)))
     scale = PENALTY * max(bmax * T, 1.0)
     notes: list[str] = []
-    zero = np.argmin(_effort(chain), axis=1)
+    zero = np.argmin(np.where(chain.allowed, action_effort(chain), np.inf), axis=1)
     report: dict[str, Any] = {"cells": list(grid.shape), "steps": K, "delta": delta,
                               "horizon": T}
     if deadline is not None:
@@ -344,17 +344,6 @@ def _deadline_cost(problem: Any, operators: Any, grid: Any, hold: float, J: floa
         return {"objective_without_deadline": None, "deadline_cost_note": str(exc)}
     return {"objective_without_deadline": free,
             "deadline_cost_relative": (free - J) / abs(free) if free else None}
-
-
-def _effort(chain: ControlledChain) -> np.ndarray:
-    """(N, A) ``sum_j |u_j| / u_max_j``, inadmissible actions at +inf."""
-    total = None
-    for inp, um in zip(chain.rates.inputs, chain.rates.u_max, strict=True):
-        e = np.abs(inp.atoms) / um
-        total = e if total is None else (total[:, :, None] + e[:, None, :]).reshape(
-            e.shape[0], -1)
-    assert total is not None
-    return np.where(chain.allowed, total, np.inf)
 
 
 def _action_controls(chain: ControlledChain) -> Any:
