@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.interpolate import RegularGridInterpolator
 
 from densnav.evaluation import evaluate
 from densnav_data.dataset import TrajectoryDataset
@@ -250,3 +251,20 @@ def test_lookahead_control_is_at_least_as_good_as_every_clear_candidate(name):
                               & (P <= c.grid.hi), axis=1) for P in chords], axis=0)
             V = c.grid.interpolate(la.values, np.clip(X + 0.1 * u, c.grid.lo, c.grid.hi))
             assert np.all(V_chosen[~blocked] >= V[~blocked] - 1e-9 * np.abs(V[~blocked]))
+
+
+@pytest.mark.parametrize("shape", [(7, 5), (4, 5, 3, 6)])
+def test_grid_interpolation_is_multilinear_between_centres(shape):
+    """CellGrid.interpolate is scipy's multilinear interpolation on the cell centres, linear
+    extrapolation in the outer half cells included; without extrapolation it holds the edge."""
+    n = len(shape)
+    g = CellGrid.from_cells(Box(lo=[-1.0] * n, hi=[2.0] * n), shape)
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(g.n_cells, 3))
+    X = rng.uniform(-1.0, 2.0, size=(400, n))
+    ref = RegularGridInterpolator(g.axes(), V.reshape(*shape, 3), method="linear",
+                                  bounds_error=False, fill_value=None)(X)
+    np.testing.assert_allclose(g.interpolate(V, X), ref, rtol=0, atol=1e-13)
+    held = sum(w[:, None] * V[c] for c, w in g.corners(X, extrapolate=False))
+    inner = np.clip(X, [a[0] for a in g.axes()], [a[-1] for a in g.axes()])
+    np.testing.assert_allclose(held, g.interpolate(V, inner), rtol=0, atol=1e-13)

@@ -148,20 +148,22 @@ class CellGrid:
         k = np.clip(k, 0, np.asarray(self.shape) - 1)
         return np.ravel_multi_index(tuple(k.T), self.shape)
 
-    def interpolate(self, values: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """Multilinear interpolation of per-cell ``values`` (N,) or (N, k) between the cell
-        centres at the rows of X (R, n), extrapolated linearly in the outer half cells (as
-        ``scipy.interpolate.RegularGridInterpolator(..., fill_value=None)``, without its
-        per-call overhead). Returns (R,) or (R, k)."""
+    def corners(self, X: np.ndarray, extrapolate: bool = True
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The multilinear stencil between cell centres at the rows of X (R, n): one
+        ``(cells (R,), weights (R,))`` per corner of the 2^n centres around each row. In the
+        outer half cells the weights extrapolate linearly (``extrapolate``) or hold the edge
+        centre's value."""
         X = np.asarray(X, dtype=float)
         shape = np.asarray(self.shape)
         t = (X - self.lo) / self.h - 0.5  # position in centre-index units
         i0 = np.clip(np.floor(t).astype(np.int64), 0, shape - 2)
         f = t - i0
+        if not extrapolate:
+            f = np.clip(f, 0.0, 1.0)
         strides = np.concatenate([np.cumprod(shape[::-1])[-2::-1], [1]]).astype(np.int64)
         base = i0 @ strides
-        V = np.asarray(values)
-        out = None
+        out = []
         for corner in range(1 << self.n_dims):
             w = np.ones(X.shape[0])
             idx = base.copy()
@@ -171,6 +173,17 @@ class CellGrid:
                     idx += strides[d]
                 else:
                     w = w * (1.0 - f[:, d])
+            out.append((idx, w))
+        return out
+
+    def interpolate(self, values: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Multilinear interpolation of per-cell ``values`` (N,) or (N, k) between the cell
+        centres at the rows of X (R, n), extrapolated linearly in the outer half cells (as
+        ``scipy.interpolate.RegularGridInterpolator(..., fill_value=None)``, without its
+        per-call overhead). Returns (R,) or (R, k)."""
+        V = np.asarray(values)
+        out = None
+        for idx, w in self.corners(X):
             term = V[idx] * (w if V.ndim == 1 else w[:, None])
             out = term if out is None else out + term
         return out

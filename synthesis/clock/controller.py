@@ -28,7 +28,6 @@ The artifact kind is ``"clock_chain_controller"``.
 
 from __future__ import annotations
 
-import itertools
 import os
 from pathlib import Path
 from typing import Any
@@ -134,15 +133,8 @@ class ClockChainController(FeedbackRecord):
             return table[cells] if table is not None else self.cell_controls(cells, times)
 
         own = g.cell_of(X)
-        s = (X - g.box.lo_array) / g.h - 0.5
-        shape = np.asarray(g.shape)
-        i0 = np.clip(np.floor(s).astype(np.int64), 0, shape - 2)
-        f = np.clip(s - i0, 0.0, 1.0)
         U = np.zeros((X.shape[0], self.n_inputs))
-        for bits in itertools.product((0, 1), repeat=g.n_dims):
-            b = np.asarray(bits)
-            w = np.prod(np.where(b == 1, f, 1.0 - f), axis=1)
-            cells = np.ravel_multi_index(tuple((i0 + b).T), g.shape)
+        for cells, w in g.corners(X, extrapolate=False):
             U += w[:, None] * at(cells, t)
         ex = self.exact[own]
         if ex.any():
