@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.artifact import Artifact, read_artifact, write_artifact
+from densnav_data.artifact import Artifact, write_artifact
 from densnav_data.errors import DensnavError
 from estimation.dictionaries import Dictionary, dictionary_from_dict
 from synthesis.actuation import saturate
@@ -43,6 +43,8 @@ class DensityController(FeedbackRecord):
     provenance, info
         Free-form metadata recorded in the artifact.
     """
+
+    artifact_kind = "controller"
 
     def __init__(
         self,
@@ -83,11 +85,7 @@ class DensityController(FeedbackRecord):
 
     def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
         """u at the rows of X (N, n) -> (N, m); ``t`` is ignored (time-invariant feedback)."""
-        X = np.asarray(X, dtype=float)
-        single = X.ndim == 1
-        X = np.atleast_2d(X)
-        if not np.all(np.isfinite(X)):
-            raise DensnavError("controller: state holds NaN or Inf")
+        X, single = self._states(X, "controller")
         rho, bar = self.densities(X)
         U = bar / np.maximum(rho, self.floor)[:, None]
         U = saturate(U, self.u_max_vector)
@@ -104,10 +102,6 @@ class DensityController(FeedbackRecord):
         return write_artifact(path, "controller", header,
                               {"rho": self.rho, "rho_bar": self.rho_bar}, overwrite=overwrite)
 
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> DensityController:
-        """Read a controller artifact written by :meth:`save`."""
-        return cls.from_artifact(read_artifact(path, "controller"))
 
     @classmethod
     def from_artifact(cls, art: Artifact) -> DensityController:

@@ -8,17 +8,22 @@ free-form info. :class:`FeedbackRecord` sets and writes those in one place.
 
 from __future__ import annotations
 
-from typing import Any
+import os
+from typing import Any, ClassVar
 
 import numpy as np
 
+from densnav_data.artifact import read_artifact
+from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance as make_provenance
 from synthesis.actuation import u_max_array
 
 
 class FeedbackRecord:
-    """Mixin: the metadata of a saved feedback (see the module docstring)."""
+    """Mixin: the metadata of a saved feedback (see the module docstring), and ``load`` of the
+    subclass's artifact kind (the subclass gives ``artifact_kind`` and ``from_artifact``)."""
 
+    artifact_kind: ClassVar[str]
     n_inputs: int
     u_max_vector: np.ndarray
     u_max: float | np.ndarray
@@ -41,6 +46,18 @@ class FeedbackRecord:
         self.provenance = dict(provenance or {})
         self.info = dict(info or {})
 
+    def _states(self, X: Any, where: str) -> tuple[np.ndarray, bool]:
+        """X as (N, n) rows of finite states, and whether one state (n,) was given."""
+        X = np.asarray(X, dtype=float)
+        single = X.ndim == 1
+        X = np.atleast_2d(X)
+        n = self.n_dims  # type: ignore[attr-defined]
+        if X.ndim != 2 or X.shape[1] != n:
+            raise DensnavError(f"{where}: states of shape {X.shape}, expected (N, {n})")
+        if not np.all(np.isfinite(X)):
+            raise DensnavError(f"{where}: state holds NaN or Inf")
+        return X, single
+
     def _record_header(self) -> dict[str, Any]:
         """The metadata as artifact header fields."""
         return {
@@ -51,3 +68,8 @@ class FeedbackRecord:
             "provenance": self.provenance or make_provenance(),
             "info": self.info,
         }
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Any:
+        """Read a controller artifact of this class's kind (written by its ``save``)."""
+        return cls.from_artifact(read_artifact(path, cls.artifact_kind))  # type: ignore[attr-defined]

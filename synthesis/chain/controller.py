@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.artifact import Artifact, read_artifact, write_artifact
+from densnav_data.artifact import Artifact, write_artifact
 from densnav_data.errors import DensnavError
 from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
@@ -53,6 +53,8 @@ class ChainController(FeedbackRecord):
     problem, objective_predicted, provenance, info
         What the controller was synthesised for and how (recorded in the artifact).
     """
+
+    artifact_kind = KIND
 
     def __init__(self, grid: CellGrid, controls: np.ndarray, u_max: np.ndarray, *,
                  value: np.ndarray | None = None, occupancy: np.ndarray | None = None,
@@ -89,14 +91,7 @@ class ChainController(FeedbackRecord):
 
     def __call__(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
         """u at the rows of X (N, n) -> (N, m); ``t`` is ignored (time-invariant feedback)."""
-        X = np.asarray(X, dtype=float)
-        single = X.ndim == 1
-        X = np.atleast_2d(X)
-        if X.shape[1] != self.n_dims:
-            raise DensnavError(f"chain controller: states of shape {X.shape}, expected "
-                               f"(N, {self.n_dims})")
-        if not np.all(np.isfinite(X)):
-            raise DensnavError("chain controller: state holds NaN or Inf")
+        X, single = self._states(X, "chain controller")
         cell = self.grid.cell_of(X)
         U = self.controls[cell]
         if self.interpolation == "multilinear":
@@ -134,10 +129,6 @@ class ChainController(FeedbackRecord):
             arrays |= self.lookahead.to_arrays()
         return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
 
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> ChainController:
-        """Read a controller artifact written by :meth:`save`."""
-        return cls.from_artifact(read_artifact(path, KIND))
 
     @classmethod
     def from_artifact(cls, art: Artifact) -> ChainController:

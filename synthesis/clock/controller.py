@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from densnav_data.artifact import Artifact, read_artifact, write_artifact
+from densnav_data.artifact import Artifact, write_artifact
 from densnav_data.errors import DensnavError
 from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
@@ -71,6 +71,8 @@ class ClockChainController(FeedbackRecord):
     problem, objective_predicted, provenance, info
         What it was synthesised for and how.
     """
+
+    artifact_kind = KIND
 
     def __init__(self, grid: CellGrid, base: np.ndarray, event_steps: np.ndarray,
                  event_cells: np.ndarray, event_controls: np.ndarray, delta: float,
@@ -181,14 +183,7 @@ class ClockChainController(FeedbackRecord):
 
     def __call__(self, X: np.ndarray, t: float | np.ndarray | None = None) -> np.ndarray:
         """u at the rows of X (N, n) at time t (a number or (N,)) -> (N, m)."""
-        X = np.asarray(X, dtype=float)
-        single = X.ndim == 1
-        X = np.atleast_2d(X)
-        if X.shape[1] != self.n_dims:
-            raise DensnavError(f"clock controller: states of shape {X.shape}, expected "
-                               f"(N, {self.n_dims})")
-        if not np.all(np.isfinite(X)):
-            raise DensnavError("clock controller: state holds NaN or Inf")
+        X, single = self._states(X, "clock controller")
         T = np.broadcast_to(np.asarray(0.0 if t is None else t, dtype=float),
                             (X.shape[0],)).copy()
         U = np.zeros((X.shape[0], self.n_inputs))
@@ -217,9 +212,6 @@ class ClockChainController(FeedbackRecord):
             arrays["tail"] = self.tail
         return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
 
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> ClockChainController:
-        return cls.from_artifact(read_artifact(path, KIND))
 
     @classmethod
     def from_artifact(cls, art: Artifact) -> ClockChainController:
