@@ -243,12 +243,18 @@ class CellGrid:
         """The grid with every cell split into ``factor`` per axis."""
         return CellGrid(self.box, tuple(int(factor) * s for s in self.shape))
 
-    def coarsened(self, factor: int = 2) -> CellGrid | None:
-        """The grid whose refinement by ``factor`` is this one (None if a count is not
-        divisible or would fall below 4 cells)."""
-        if any(s % factor or s // factor < 4 for s in self.shape):
-            return None
-        return CellGrid(self.box, tuple(s // factor for s in self.shape))
+    def halved(self) -> CellGrid | None:
+        """The next coarser grid of the coarse-to-fine hierarchy: an even count halved, an odd
+        count to the largest odd count at most half of it (an axis with a cell centred on its
+        midpoint, e.g. v = 0, keeps one); every spacing at least doubles. None if a count would
+        fall below 4 cells."""
+        out = []
+        for s in self.shape:
+            c = s // 2 if s % 2 == 0 else (s // 2 if (s // 2) % 2 else s // 2 - 1)
+            if c < 4:
+                return None
+            out.append(c)
+        return CellGrid(self.box, tuple(out))
 
     def parents_in(self, coarse: CellGrid) -> np.ndarray:
         """(N,) flat index in ``coarse`` of the cell holding each of this grid's centres."""

@@ -42,7 +42,7 @@ ITERATIVE_MAXITER = 2_000
 #: restart length of the GMRES fallback (when BiCGSTAB breaks down)
 GMRES_RESTART = 60
 #: drop tolerance and fill factor of the incomplete LU preconditioner (measured, see the docs)
-ILU_DROP_TOL = 1e-2
+ILU_DROP_TOL = 0.3
 ILU_FILL_FACTOR = 10.0
 
 

@@ -1,6 +1,8 @@
 """Solving the chain program: coarse-to-fine policy iteration, and the occupancy LP on top.
 
-The grid is halved per axis down to :data:`COARSEST_CELLS` cells (while the counts divide).
+The grid is halved per axis (:meth:`CellGrid.halved`: odd counts to the largest odd count at most
+half) down to :data:`COARSEST_CELLS` cells per axis (:data:`COARSEST_CELLS_HIGH_DIM` in 3 and
+more dimensions, where a coarse level is cheap and saves fine policy-iteration steps).
 Each level starts from the greedy policy of the previous level's value function, interpolated
 multilinearly to the new cell centres, and runs policy iteration to the exact optimum of its
 own chain. Problems with probabilistic sets then solve the occupancy LP on the finest chain,
@@ -30,6 +32,8 @@ from synthesis.chain.lp import solve_occupancy_lp
 
 #: the coarsest level of the coarse-to-fine hierarchy has at least this many cells per axis
 COARSEST_CELLS = 16
+#: the same in 3 and more dimensions
+COARSEST_CELLS_HIGH_DIM = 6
 SOLVERS = ("exact", "lp")
 
 ChainBuilder = Callable[[CellGrid], ControlledChain]
@@ -63,11 +67,14 @@ class ChainSolution:
     multipliers: list[float] = field(default_factory=list)
 
 
-def hierarchy(grid: CellGrid, coarsest: int = COARSEST_CELLS) -> list[CellGrid]:
-    """Grids from the coarsest to ``grid``, each the refinement by 2 of the previous."""
+def hierarchy(grid: CellGrid, coarsest: int | None = None) -> list[CellGrid]:
+    """Grids from the coarsest to ``grid``, each the :meth:`CellGrid.halved` of the next;
+    ``coarsest`` cells per axis at least (default by dimension, :data:`COARSEST_CELLS`)."""
+    if coarsest is None:
+        coarsest = COARSEST_CELLS if grid.n_dims <= 2 else COARSEST_CELLS_HIGH_DIM
     out = [grid]
     while True:
-        c = out[-1].coarsened(2)
+        c = out[-1].halved()
         if c is None or min(c.shape) < coarsest:
             return out[::-1]
         out.append(c)

@@ -133,13 +133,14 @@ def fields_of(operators: Any, problem: Any) -> Callable[[np.ndarray], np.ndarray
 
 
 def refinement_change(solution: ChainSolution) -> float | None:
-    """``|J_h - J_2h|`` over the last refinement of the coarse-to-fine solve (None without a
-    level at half the resolution): the grid term of the objective's interval."""
+    """``|J_h - J_H|`` over the last refinement of the coarse-to-fine solve, whose coarser
+    level has at least twice the spacing on every axis (None without such a level): the grid
+    term of the objective's interval."""
     levels = [lv for lv in solution.levels if lv.method == "policy-iteration"]
     if len(levels) < 2:
         return None
     fine, coarse = levels[-1], levels[-2]
-    if any(f != 2 * c for f, c in zip(fine.shape, coarse.shape, strict=True)):
+    if any(f < 2 * c for f, c in zip(fine.shape, coarse.shape, strict=True)):
         return None
     return abs(fine.value - coarse.value)
 

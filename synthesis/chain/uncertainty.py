@@ -12,10 +12,11 @@ bracketing u, weighted so their mean is u: the rates are linear in u between con
 (:mod:`synthesis.chain.rates`), so the mixture has exactly the rates of u.
 
 The bootstrap covers the fit's sampling error only; the grid's discretisation error is the
-same for every replicate. When the coarse-to-fine solve has a level at half the resolution,
-the interval is widened on both sides by the change of the value over that last refinement,
-``|J_h - J_2h|``: if the error falls like ``C h^p`` with ``p >= 1`` (the scheme is first order
-at worst), ``|J_h - J_2h| = C h^p (2^p - 1) >= |J_h - J|``. Without such a level the interval
+same for every replicate. When the coarse-to-fine solve has a level with at least twice the
+spacing on every axis (H >= 2 h), the interval is widened on both sides by the change of the
+value over that last refinement, ``|J_h - J_H|``: if the error falls like ``C h^p`` with
+``p >= 1`` (the scheme is first order at worst), ``|J_h - J_H| = C h^p ((H/h)^p - 1) >=
+|J_h - J|``. Without such a level the interval
 is the bootstrap's alone and says so (``grid_error`` None). ``docs/markov-chain.md`` measures
 both parts.
 """
