@@ -146,10 +146,16 @@ def test_refining_the_grid_moves_u_trap_monotonically():
     assert values[2] <= p.initial.mass / 0.01  # the trivial bound (max b = 1)
 
 
-def test_a_grid_too_large_is_refused_before_allocating():
-    p = suite("example2-wide")
-    with pytest.raises(DensnavError, match=r"20000x20000 = 400,000,000 cells needs about .* GiB"):
-        synthesize_chain(p, single_integrator(2), cells=20000)
+@pytest.mark.parametrize(("name", "model", "cells", "estimate"), [
+    ("example2-wide", single_integrator(2), 20000,
+     r"20000x20000 = 400,000,000 cells needs about .* GiB"),
+    ("force-example2", double_integrator(2), 64,
+     r"64x64x64x64 = 16,777,216 cells needs about [0-9.]+ GiB, over the limit of 4.0 GiB"),
+], ids=["2d", "4d"])
+def test_a_grid_too_large_is_refused_before_allocating(name, model, cells, estimate):
+    # in 2-D and in 4-D, with its estimate
+    with pytest.raises(DensnavError, match=estimate):
+        synthesize_chain(suite(name), model, cells=cells)
 
 
 def test_a_model_of_another_dimension_is_named():

@@ -1,5 +1,6 @@
-"""The chain program in 4-D and with error bars: the flow-ordered iterative solver against LU,
-the memory refusal of 4-D grids, and the bootstrap interval on the predicted objective."""
+"""The chain program in 4-D and with error bars: the flow-ordered iterative solver against LU
+and the bootstrap interval on the predicted objective (the memory refusal of 4-D grids is
+tested with the 2-D one, in test_chain.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from scipy.sparse.csgraph import connected_components
 import synthesis.chain.linalg as linalg
 from densnav.evaluation import evaluate
 from densnav_data.dataset import TrajectoryDataset
-from densnav_data.errors import DensnavError
 from estimation.bootstrap import bootstrap_dataset
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
@@ -82,13 +82,6 @@ def test_iterative_solves_equal_lu_and_policy_iteration_agrees(force_chain, monk
     assert iterative.evaluation.value == pytest.approx(direct.evaluation.value, rel=1e-9)
     assert np.array_equal(iterative.policy.indices()[chain.live],
                           direct.policy.indices()[chain.live])
-
-
-def test_a_4d_grid_too_large_is_refused_with_its_estimate():
-    p = suite("force-example2")
-    with pytest.raises(DensnavError, match=r"64x64x64x64 = 16,777,216 cells needs about "
-                                           r"[0-9.]+ GiB, over the limit of 4.0 GiB"):
-        synthesize_chain(p, double_integrator(2), cells=64)
 
 
 def test_controls_value_is_the_policy_value_on_its_own_chain():
