@@ -20,6 +20,7 @@ from densnav.benchmark import (
     write_suite,
 )
 from densnav.benchmark.output import is_bench_folder
+from densnav.commands.options import add_dictionary_option, add_output_folder_options
 from densnav_data.atomic import atomic_dir
 from densnav_data.errors import DensnavError
 
@@ -60,14 +61,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cells", type=int, default=None,
                    help="cells per axis of densnav's chain program (default: each problem's "
                         "[synthesis] cells, else 128 in 2-D; densnav-fine doubles it)")
-    p.add_argument("--dictionary", default=None,
-                   help="the paper program's dictionary spec (default: each problem's "
-                        "[synthesis] dictionary)")
-    p.add_argument("--out", default=None,
-                   help="output folder (default runs/bench-<UTC time>; written under a "
-                        "temporary name and renamed when complete)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing suite output at --out (kept if this run fails)")
+    add_dictionary_option(p, None, "the paper program's dictionary spec (default: each "
+                                   "problem's [synthesis] dictionary)")
+    add_output_folder_options(p, "benchmark output folder", "runs/bench-<UTC time>")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the delta_0 samples")
     p.add_argument("--all-problems", action="store_true",
                    help="also run paper-absorbing on problems with unsafe sets (~40 s each; "

@@ -9,7 +9,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from densnav.commands.options import add_closed_loop_options, command_parser
+from densnav.commands.options import (
+    add_closed_loop_options,
+    add_output_folder_options,
+    command_parser,
+)
 from densnav.pipeline import PIPELINE_METHODS, fresh_run_dir, run_pipeline
 
 EPILOG = """\
@@ -28,11 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = command_parser(subparsers, "demo",
                        "run the whole pipeline on the paper's Example 2 and write a run folder",
                        __doc__.splitlines()[0], EPILOG)
-    p.add_argument("--out", default=None, help="run folder (default: a fresh folder under runs/)")
     p.add_argument("--problem", default=None,
                    help="problem TOML (default synthesis/problems/example2-wide.toml)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing run folder at --out (kept intact if the run fails)")
+    add_output_folder_options(p, "run folder", "a fresh folder under runs/")
     p.add_argument("--dataset", default=None,
                    help="trajectory dataset (default datasets/velocity-robot.zarr)")
     p.add_argument("--collect", action="store_true",

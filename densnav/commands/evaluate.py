@@ -16,7 +16,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from densnav.commands.options import add_closed_loop_options, command_parser
+from densnav.commands.options import (
+    add_closed_loop_options,
+    add_output_folder_options,
+    command_parser,
+)
 from densnav.evaluation import (
     REFERENCE_TRANSCRIBED,
     check_controller_matches,
@@ -51,11 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--controller", required=True,
                    help="controller / stabilised-policy artifact (.npz) or baseline:NAME")
-    p.add_argument("--out", required=True,
-                   help="run folder to write (complete or absent: built under a temporary "
-                        "name, then renamed)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing run folder at --out (kept intact if this run fails)")
+    add_output_folder_options(p, "run folder")
     add_closed_loop_options(p)
     p.add_argument("--robot", default=None,
                    help="robot name or MJCF path (default: the problem's robot)")

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from densnav import fit_report as fr
+from densnav.commands.options import add_dictionary_option
 from densnav_data.atomic import check_output_file
 from densnav_data.dataset import CHUNK_ROWS, TrajectoryDataset
 from densnav_data.errors import DensnavError
@@ -63,10 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("dataset", help="trajectory dataset (zarr store)")
-    p.add_argument("--dictionary", default="legendre:8",
-                   help="dictionary spec: legendre:DEG (default legendre:8), monomial:DEG, "
-                        "rbf:grid=K,width=W, mrrbf:grid=K,width=W,levels=W1/W2,half=H,"
-                        "peaks=X/Y (multiresolution RBF), ortho:<spec>")
+    add_dictionary_option(p, "legendre:8", "dictionary spec (default legendre:8)")
     p.add_argument("--out", required=True, help="operator-model file to write (.npz)")
     p.add_argument("--ridge", type=float, default=0.0, help="ridge on G/N (default 0)")
     p.add_argument("--no-drift", action="store_true",

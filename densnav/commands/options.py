@@ -1,4 +1,5 @@
-"""What several commands share: their parser with its examples, the closed-loop options."""
+"""What several commands share: their parser with its examples, the closed-loop options, the
+output folder options, the dictionary spec."""
 
 from __future__ import annotations
 
@@ -11,6 +12,18 @@ _RST_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
 _RST_LITERAL = re.compile(r"``([^`]*)``|`([^`]*)`")
 
 
+#: the dictionary specs ``--dictionary`` takes, in words
+DICTIONARY_SPECS = ("legendre:DEG, monomial:DEG, rbf:grid=K,width=W, "
+                    "mrrbf:grid=K,width=W,levels=W1/W2,half=H,peaks=X/Y (multiresolution RBF), "
+                    "ortho:<spec>; e.g. legendre:10, rbf:grid=10,width=0.25")
+
+
+def add_dictionary_option(p: argparse.ArgumentParser, default: str | None, said: str) -> None:
+    """``--dictionary``, a dictionary spec (:data:`DICTIONARY_SPECS`); ``said`` is what it is
+    for and what it defaults to, in words (the start of its help)."""
+    p.add_argument("--dictionary", default=default, help=f"{said}: {DICTIONARY_SPECS}")
+
+
 def add_closed_loop_options(p: argparse.ArgumentParser) -> None:
     """``--rollouts``, ``--horizon``, ``--control-dt`` (default: the problem's ``[evaluation]``
     section) and ``--seed`` of a closed-loop evaluation."""
@@ -18,6 +31,28 @@ def add_closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=float, default=None, help="simulated time T (s)")
     p.add_argument("--control-dt", type=float, default=None, help="control period (s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+
+
+def add_output_folder_options(p: argparse.ArgumentParser, what: str,
+                              default: str | None = None) -> None:
+    """``--out``, a folder written whole (built under a temporary name, then renamed), and
+    ``--overwrite``, which replaces an existing one (kept intact if the run fails).
+
+    Parameters
+    ----------
+    p
+        The command's parser.
+    what
+        What the folder is, in words (``"run folder"``).
+    default
+        What ``--out`` defaults to, in words; None: ``--out`` is required.
+    """
+    where = "" if default is None else f"default {default}; "
+    p.add_argument("--out", required=default is None, default=None,
+                   help=f"{what} to write ({where}complete or absent: built under a temporary "
+                        "name, then renamed)")
+    p.add_argument("--overwrite", action="store_true",
+                   help=f"replace an existing {what} at --out (kept intact if this run fails)")
 
 
 def port_number(text: str) -> int:

@@ -15,6 +15,7 @@ import resource
 import sys
 from typing import Any
 
+from densnav.commands.options import add_dictionary_option
 from densnav_data.atomic import check_output_file
 from densnav_data.errors import DensnavError
 from estimation.model import OperatorModel, load_operators
@@ -75,11 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    choices=sorted(set(CHAIN_SOLVERS) | set(PAPER_SOLVERS)),
                    help=f"chain: {' or '.join(CHAIN_SOLVERS)} (default exact); paper: "
                         f"{', '.join(PAPER_SOLVERS)} (default: the problem's, else highs)")
-    p.add_argument("--dictionary", default=None,
-                   help="paper: dictionary spec (default: the problem's [synthesis] dictionary "
-                        "or legendre:8): legendre:DEG, monomial:DEG, rbf:grid=K,width=W, "
-                        "mrrbf:grid=K,width=W,levels=W1/W2,half=H,peaks=X/Y, ortho:<spec>; "
-                        "e.g. legendre:10, rbf:grid=10,width=0.25")
+    add_dictionary_option(p, None, "paper: dictionary spec (default: the problem's [synthesis] "
+                                   "dictionary or legendre:8)")
     p.add_argument("--mode", default="fields", choices=("fields", "projected"),
                    help="how an operator-model file gives the operators (default fields; the "
                         "chain method needs fields)")
