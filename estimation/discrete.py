@@ -22,14 +22,15 @@ using the empirical input moments kept in the statistics.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from densnav_data.dataset import TrajectoryDataset
 from densnav_data.errors import DensnavError
 from densnav_data.geometry import Box
 from estimation.diagnostics import coordinate_coefficients
-from estimation.dictionaries import Dictionary
-from estimation.edmd import check_samples, resolve_dictionary, solve_generators
+from estimation.edmd import EDMDEstimator, check_samples, solve_generators
 from estimation.episodes import dataset_chunks, episode_ends_from_ids, episode_mask
 from estimation.statistics import StatisticsAccumulator, SufficientStatistics
 
@@ -90,7 +91,8 @@ def generators_from_koopman(
     return L
 
 
-class DiscreteEDMD:
+@dataclass(eq=False)
+class DiscreteEDMD(EDMDEstimator):
     """Bilinear discrete EDMD with control held over a period (scikit-learn shaped).
 
     Parameters
@@ -114,47 +116,17 @@ class DiscreteEDMD:
     statistics_, n_samples_, rank_, condition_number_, dt_, dictionary_
     """
 
-    def __init__(
-        self,
-        dictionary: Dictionary | str = "legendre:8",
-        ridge: float = 0.0,
-        fit_drift: bool = True,
-        generator: str = "second_order",
-        box: Box | None = None,
-        chunk_rows: int = 65536,
-        cond_warn: float = 1e12,
-        progress: bool = False,
-    ) -> None:
-        self.dictionary = dictionary
-        self.ridge = ridge
-        self.fit_drift = fit_drift
-        self.generator = generator
-        self.box = box
-        self.chunk_rows = chunk_rows
-        self.cond_warn = cond_warn
-        self.progress = progress
-
-    def resolve_dictionary(self, box: Box | None = None) -> Dictionary:
-        """The dictionary (a spec string is built on ``box``, else on the ``box`` setting)."""
-        return resolve_dictionary(self.dictionary, box, self.box)
-
-    def fit(
-        self, X: np.ndarray, U: np.ndarray, *, dt: float, episode_ends: np.ndarray | None = None
-    ) -> DiscreteEDMD:
-        """Fit on arrays of rows; ``episode_ends`` (exclusive) default one episode.
-
-        Returns
-        -------
-        DiscreteEDMD
-            self.
-        """
-        self._acc = None
-        return self.partial_fit(X, U, dt=dt, episode_ends=episode_ends)
+    generator: str = "second_order"
+    box: Box | None = None
+    chunk_rows: int = 65536
+    cond_warn: float = 1e12
+    progress: bool = False
 
     def partial_fit(
         self, X: np.ndarray, U: np.ndarray, *, dt: float, episode_ends: np.ndarray | None = None
     ) -> DiscreteEDMD:
-        """Add the transitions of (X, U) and re-solve (returns self)."""
+        """Add the transitions of (X, U) and re-solve (returns self); ``episode_ends``
+        (exclusive) default one episode. ``fit`` (same arguments) starts from no samples."""
         if not (np.isfinite(dt) and dt > 0):
             raise DensnavError(f"DiscreteEDMD: dt must be a finite number > 0, got {dt!r}")
         first = getattr(self, "_acc", None) is None
@@ -195,16 +167,9 @@ class DiscreteEDMD:
         if not self.fit_drift:
             L[0] = 0.0
         A = coordinate_coefficients(self.dictionary_)  # (n, D): x_k ~ A[k] @ Psi
+        self._record(stats, info)
         self.koopman_ = K
         self.generators_ = L
         self.fields_ = np.einsum("kd,jde->jke", A, L)
-        self.statistics_ = stats
-        self.n_samples_ = stats.n_samples
-        self.rank_ = info["rank"]
-        self.condition_number_ = info["condition_number"]
         self.derivatives_ = f"discrete:{self.generator}"
         return self
-
-    def predict_fields(self, X: np.ndarray) -> np.ndarray:
-        """Vector fields (N, m+1, n) at the rows of X (the coordinate rows of the generators)."""
-        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary_.eval(X))

@@ -10,6 +10,7 @@ the positions (:mod:`estimation.positions`, ``derivatives="positions"``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ from estimation.statistics import StatisticsAccumulator, SufficientStatistics
 __all__ = [
     "DERIVATIVES",
     "DIFFERENCES",
+    "EDMDEstimator",
     "GeneratorEDMD",
     "IllConditionedWarning",
     "check_samples",
@@ -106,7 +108,52 @@ def resolve_dictionary(
     return make_dictionary(dictionary, box)
 
 
-class GeneratorEDMD:
+@dataclass(eq=False)
+class EDMDEstimator:
+    """What the EDMD estimators share (:class:`GeneratorEDMD`,
+    :class:`~estimation.discrete.DiscreteEDMD`): their leading settings, the dictionary they
+    resolve, ``fit`` as a ``partial_fit`` from no samples, and the fields they predict.
+
+    The settings are dataclass fields (scikit-learn shaped: the constructor only stores them);
+    an estimator adds its own after these three, among them ``box``, ``chunk_rows``,
+    ``cond_warn`` and ``progress``. It defines ``partial_fit`` and sets ``fields_`` (m+1, n, D)
+    and ``dictionary_`` when it solves.
+    """
+
+    dictionary: Dictionary | str = "legendre:8"
+    ridge: float = 0.0
+    fit_drift: bool = True
+
+    def resolve_dictionary(self, box: Box | None = None) -> Dictionary:
+        """The dictionary (a spec string is built on ``box``, else on the ``box`` setting)."""
+        return resolve_dictionary(self.dictionary, box, self.box)
+
+    def fit(self, *args: Any, **kwargs: Any) -> EDMDEstimator:
+        """Fit on arrays of rows: :meth:`partial_fit` (same arguments) after forgetting every
+        sample seen before.
+
+        Returns
+        -------
+        EDMDEstimator
+            self.
+        """
+        self._acc = None
+        return self.partial_fit(*args, **kwargs)
+
+    def _record(self, stats: SufficientStatistics, info: dict[str, Any]) -> None:
+        """The fitted attributes every estimator has, from its statistics and its solve."""
+        self.statistics_ = stats
+        self.n_samples_ = stats.n_samples
+        self.rank_ = info["rank"]
+        self.condition_number_ = info["condition_number"]
+
+    def predict_fields(self, X: np.ndarray) -> np.ndarray:
+        """Vector fields (N, m+1, n) at the rows of X (the coordinate rows of the fields)."""
+        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary_.eval(X))
+
+
+@dataclass(eq=False)
+class GeneratorEDMD(EDMDEstimator):
     """Generator EDMD with control (scikit-learn shaped).
 
     Parameters
@@ -147,29 +194,13 @@ class GeneratorEDMD:
         Accumulation engine actually used (``"moments"`` or ``"direct"``).
     """
 
-    def __init__(
-        self,
-        dictionary: Dictionary | str = "legendre:8",
-        ridge: float = 0.0,
-        fit_drift: bool = True,
-        derivatives: str = "xdot",
-        difference: str = "auto",
-        method: str = "auto",
-        chunk_rows: int = 65536,
-        cond_warn: float = 1e12,
-        box: Box | None = None,
-        progress: bool = False,
-    ) -> None:
-        self.dictionary = dictionary
-        self.ridge = ridge
-        self.fit_drift = fit_drift
-        self.derivatives = derivatives
-        self.difference = difference
-        self.method = method
-        self.chunk_rows = chunk_rows
-        self.cond_warn = cond_warn
-        self.box = box
-        self.progress = progress
+    derivatives: str = "xdot"
+    difference: str = "auto"
+    method: str = "auto"
+    chunk_rows: int = 65536
+    cond_warn: float = 1e12
+    box: Box | None = None
+    progress: bool = False
 
     # -- setup -------------------------------------------------------------------------------
     def resolve_dictionary(self, box: Box | None = None) -> Dictionary:
@@ -181,7 +212,7 @@ class GeneratorEDMD:
             )
         if self.difference not in DIFFERENCES:
             raise DensnavError(f"difference must be one of {DIFFERENCES}, got {self.difference!r}")
-        return resolve_dictionary(self.dictionary, box, self.box)
+        return super().resolve_dictionary(box)
 
     def _start(self, dictionary: Dictionary, n_inputs: int) -> None:
         self.dictionary_ = dictionary
@@ -250,21 +281,7 @@ class GeneratorEDMD:
         Xs, Us, Xd, rows = position_differences(Q, U, ends, float(dt), sampling)
         return Xs, Us, Xd, None, rows
 
-    # -- fitting -----------------------------------------------------------------------------
-    def fit(
-        self,
-        X: np.ndarray,
-        U: np.ndarray,
-        Xdot: np.ndarray | None = None,
-        *,
-        episode_ends: np.ndarray | None = None,
-        dt: float | None = None,
-        attrs: dict[str, Any] | None = None,
-    ) -> GeneratorEDMD:
-        """Fit on arrays (rows of samples); see :meth:`partial_fit`."""
-        self._acc = None
-        return self.partial_fit(X, U, Xdot, episode_ends=episode_ends, dt=dt, attrs=attrs)
-
+    # -- fitting (``fit``: :meth:`EDMDEstimator.fit`) -----------------------------------------
     def partial_fit(
         self,
         X: np.ndarray,
@@ -361,12 +378,9 @@ class GeneratorEDMD:
         L, F, info = solve_generators(
             stats, self.ridge, self.fit_drift, self.cond_warn, who=f"EDMD {self.dictionary_.spec}"
         )
-        self.statistics_ = stats
+        self._record(stats, info)
         self.generators_ = L
         self.fields_ = F
-        self.n_samples_ = stats.n_samples
-        self.rank_ = info["rank"]
-        self.condition_number_ = info["condition_number"]
         self.n_regressors_ = info["n_regressors"]
         return self
 
@@ -374,7 +388,3 @@ class GeneratorEDMD:
     def predict_dpsi(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Predicted ``d/dt Psi(x)`` (N, D) for inputs U: ``Psi(X) @ L(u)^T`` row-wise."""
         return predict_dpsi(self.generators_, self.dictionary_, X, U)
-
-    def predict_fields(self, X: np.ndarray) -> np.ndarray:
-        """Regressed vector fields (N, m+1, n) at the rows of X."""
-        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary_.eval(X))
