@@ -33,13 +33,27 @@ def _positions(X: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
     return X[:, 0], X[:, 1]
 
 
+#: the flow fields by kind (each registers itself when it is defined)
+FLOWS: dict[str, type[FlowField]] = {}
+
+
 @dataclass(frozen=True)
 class FlowField:
-    """Base of the flow fields: ``velocity(X) -> (N, 2)``, ``jacobian(X) -> (N, 2, 2)``."""
+    """Base of the flow fields: ``velocity(X) -> (N, 2)``, ``jacobian(X) -> (N, 2, 2)``.
+
+    A field is a frozen dataclass of its parameters, defined as
+    ``class Kind(FlowField, kind="name", positive="parameter")``: ``kind`` names it in a spec
+    and in :data:`FLOWS`, ``positive`` is the parameter that must be > 0 (a length scale);
+    every parameter must be finite.
+    """
 
     kind: ClassVar[str] = ""
-    #: the parameter that must be > 0 (a length scale); every parameter must be finite
     positive: ClassVar[str] = ""
+
+    def __init_subclass__(cls, kind: str, positive: str, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.kind, cls.positive = kind, positive
+        FLOWS[kind] = cls
 
     def __post_init__(self) -> None:
         values = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -73,11 +87,9 @@ class FlowField:
 
 
 @dataclass(frozen=True)
-class Vortex(FlowField):
+class Vortex(FlowField, kind="vortex", positive="core"):
     """Gaussian-core vortex (see the module docstring)."""
 
-    kind: ClassVar[str] = "vortex"
-    positive: ClassVar[str] = "core"
     strength: float = 2.0
     core: float = 0.5
     cx: float = 0.0
@@ -110,11 +122,9 @@ class Vortex(FlowField):
 
 
 @dataclass(frozen=True)
-class River(FlowField):
+class River(FlowField, kind="river", positive="half_width"):
     """Parabolic channel flow along x (see the module docstring)."""
 
-    kind: ClassVar[str] = "river"
-    positive: ClassVar[str] = "half_width"
     speed: float = 0.6
     half_width: float = 1.0
     y0: float = 0.0
@@ -135,9 +145,6 @@ class River(FlowField):
     def peak_speed(self) -> float:
         """Largest |w| (on the centre line)."""
         return float(abs(self.speed))
-
-
-FLOWS: dict[str, type[FlowField]] = {"vortex": Vortex, "river": River}
 
 
 def parse_flow(spec: str) -> FlowField:
