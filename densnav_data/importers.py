@@ -290,8 +290,11 @@ def import_npz(
 
     Parameters
     ----------
-    path
-        ``.npz`` file holding ``x (N, n)`` and ``u (N, m)`` (keys configurable).
+    path, x_key, u_key
+        ``.npz`` file holding ``x (N, n)`` and ``u (N, m)`` under the keys ``x_key`` and
+        ``u_key``.
+    out, sampling, box, overwrite
+        As in :func:`import_csv`.
     xdot_key
         Key of ``xdot (N, n)``; default: ``"xdot"`` if present.
     episode_key
