@@ -34,6 +34,10 @@ from densnav_data.limits import MAX_DEGREE, MAX_DICTIONARY, check_count
 from estimation.quadrature import box_quadrature, gram_matrix
 from estimation.rbf import RBFDictionary, parse_mrrbf_spec
 
+#: rows evaluated at a time by the polynomial dictionaries (measured: 4,096 rows of a 35-term
+#: 4-D dictionary take 0.6 s per 1.7 M rows, the whole array at once 5.3 s)
+EVAL_BLOCK_ROWS = 4096
+
 
 @runtime_checkable
 class Dictionary(Protocol):
@@ -128,26 +132,37 @@ class _PolynomialDictionary:
 
     def eval(self, X: np.ndarray) -> np.ndarray:
         X = as_rows(X, self.n_dims, self.spec)
-        V = self.univariate_values(X)
-        out = np.ones((X.shape[0], self.n_features))
-        for k in range(self.n_dims):
-            out *= V[:, k, self.indices[:, k]]
+        out = np.empty((X.shape[0], self.n_features))
+        for rows in _blocks(X.shape[0]):
+            # (features, rows) products of contiguous gathered rows: 8x faster than gathering
+            # along the last axis of the whole (N, n, degree + 1) table (memory-bound)
+            VT = self.univariate_values(X[rows]).transpose(1, 2, 0)
+            block = np.ones((self.n_features, VT.shape[2]))
+            for k in range(self.n_dims):
+                block *= VT[k][self.indices[:, k]]
+            out[rows] = block.T
         return out
 
     def grad(self, X: np.ndarray) -> np.ndarray:
         X = as_rows(X, self.n_dims, self.spec)
-        V, dV = self.univariate_tables(X)
         n = self.n_dims
-        factors = [V[:, k, self.indices[:, k]] for k in range(n)]
-        dfactors = [dV[:, k, self.indices[:, k]] for k in range(n)]
         out = np.empty((X.shape[0], self.n_features, n))
-        for j in range(n):
-            g = dfactors[j].copy()
-            for k in range(n):
-                if k != j:
-                    g *= factors[k]
-            out[:, :, j] = g
+        for rows in _blocks(X.shape[0]):
+            V, dV = (t.transpose(1, 2, 0) for t in self.univariate_tables(X[rows]))
+            factors = [V[k][self.indices[:, k]] for k in range(n)]
+            dfactors = [dV[k][self.indices[:, k]] for k in range(n)]
+            for j in range(n):
+                g = dfactors[j].copy()
+                for k in range(n):
+                    if k != j:
+                        g *= factors[k]
+                out[rows, :, j] = g.T
         return out
+
+
+def _blocks(n_rows: int) -> list[slice]:
+    """Row blocks of :data:`EVAL_BLOCK_ROWS` (the products stay in cache)."""
+    return [slice(s, min(s + EVAL_BLOCK_ROWS, n_rows)) for s in range(0, n_rows, EVAL_BLOCK_ROWS)]
 
 
 class LegendreDictionary(_PolynomialDictionary):
