@@ -13,7 +13,9 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -140,6 +142,28 @@ def discard_dir(tmp: str | os.PathLike) -> None:
 
 
 @contextlib.contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """Hold a SIGINT that arrives inside the block and deliver it (to the handler that was in
+    place) when the block ends, so a short step such as creating a staging folder and keeping
+    its name cannot be cut in two. Off the main thread (where Python delivers no signals)
+    it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[tuple[int, object]] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append((signum, frame)))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            if callable(previous):
+                previous(*caught[0])
+            elif previous != signal.SIG_IGN:
+                raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
 def atomic_dir(final: str | os.PathLike, *, overwrite: bool, is_ours: Callable[[Path], bool],
                what: str) -> Iterator[Path]:
     """Build a folder in a staging folder and rename it to ``final`` when the block succeeds.
@@ -148,10 +172,13 @@ def atomic_dir(final: str | os.PathLike, *, overwrite: bool, is_ours: Callable[[
     it was; the exception propagates.
     """
     final = check_replaceable(final, overwrite, is_ours, what)
-    tmp = staging_dir(final)
+    tmp = None
     try:
+        with sigint_deferred():  # a Ctrl-C while the folder is made is raised once it is known
+            tmp = staging_dir(final)
         yield tmp
         commit_dir(tmp, final)
     except BaseException:
-        discard_dir(tmp)
+        if tmp is not None:
+            discard_dir(tmp)
         raise

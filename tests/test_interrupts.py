@@ -146,3 +146,21 @@ def test_evaluate_sigint_from_outside(w):
     assert proc.returncode == 130, err.decode()
     assert checksums(w / "run") == before
     assert [p.name for p in w.iterdir() if p.name.startswith(".")] == []
+
+
+def test_sigint_while_the_staging_folder_is_made_leaves_nothing(w, monkeypatch):
+    """A Ctrl-C that lands between creating the staging folder and knowing its name (the race
+    of a SIGINT from outside under load) is held until the name is kept, then removes it."""
+    real = densnav_data.atomic.tempfile.mkdtemp
+
+    def mkdtemp_then_sigint(*args, **kwargs):
+        path = real(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at the next bytecode
+        return path
+
+    monkeypatch.setattr(densnav_data.atomic.tempfile, "mkdtemp", mkdtemp_then_sigint)
+    with pytest.raises(KeyboardInterrupt):
+        with densnav_data.atomic.atomic_dir(w / "out", overwrite=False, is_ours=lambda p: True,
+                                            what="run"):
+            pytest.fail("the block must not start")
+    assert [p.name for p in w.iterdir() if p.name.startswith(".")] == []
