@@ -297,6 +297,9 @@ def _reference(problem: Any, X0: np.ndarray, ctx: BenchContext) -> MethodOutcome
     kwargs: dict[str, Any] = {"horizon": None, **ctx.options("reference")}
     if not problem.robot_kind.single_integrator:
         kwargs.setdefault("fields_fn", analytic_operators(problem).fields)
+    # other dynamics are optimised in the closed loop's accounting (docs/reference.md)
+    kwargs.setdefault("control_dt", ctx.settings.control_dt)
+    kwargs.setdefault("eval_horizon", ctx.settings.horizon)
     if "start_policies" not in kwargs:  # from every baseline's and admissible method's path
         kwargs["start_policies"] = [make_baseline(b, problem, **ctx.options(b))
                                     for b in ("proportional", "potential-field",

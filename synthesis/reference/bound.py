@@ -23,6 +23,7 @@ from synthesis.reference.closed_form import (
     infinite_end,
     radial_center,
 )
+from synthesis.reference.held import held_reference
 from synthesis.reference.model import (
     FieldsFn,
     Policy,
@@ -44,7 +45,8 @@ class ReferenceResult:
     Attributes
     ----------
     values : (R,) open-loop optimum per initial condition.
-    method : (R,) ``"closed_form"`` or ``"transcription"``.
+    method : (R,) ``"closed_form"``, ``"transcription"`` or ``"held"`` (dynamics other than
+        ``x' = u``, in the evaluator's accounting).
     feasible : (R,) whether the returned trajectory satisfies the hard constraints
         (checked at every grid node; always True for the closed form).
     horizon : the horizon used (``inf`` for the infinite horizon).
@@ -71,6 +73,9 @@ def reference_objective(
     maxiter: int = 200,
     margin: float = 0.01,
     start_policies: Sequence[Policy] = (),
+    control_dt: float = 0.1,
+    eval_horizon: float = 500.0,
+    n_window: int = 400,
     return_info: bool = False,
 ) -> np.ndarray | ReferenceResult:
     """Open-loop optimum of the problem's objective from each row of ``X0``.
@@ -83,7 +88,8 @@ def reference_objective(
     X0
         (R, n) initial states.
     horizon
-        Objective horizon T; ``None`` means infinite (weights must decay).
+        Objective horizon T; ``None`` means infinite (weights must decay; for dynamics other
+        than ``x' = u``: the evaluator's ``eval_horizon`` plus the frozen-state tail).
     fields_fn
         Vector fields ``X -> (N, m+1, n)`` of ``x' = f_0 + sum_j f_j u_j``; default: the single
         integrator for the ``velocity`` robot. The transcription needs them linear
@@ -101,6 +107,10 @@ def reference_objective(
         grid, inputs averaged per interval) seed the optimiser besides the built-in starts
         (peak steering, obstacle detours, saturated LQR tracking of the instantaneous peak).
         The reference is then at least the best of them up to the interval discretisation.
+    control_dt, eval_horizon, n_window
+        Dynamics other than ``x' = u`` (:mod:`synthesis.reference.held`): the closed loop's
+        control period (inputs held over it), its horizon (with ``horizon=None``) and the
+        periods whose inputs the optimiser moves (each start keeps its inputs after them).
     return_info
         Return a :class:`ReferenceResult` instead of the bare values.
 
@@ -142,16 +152,26 @@ def reference_objective(
         if method == "closed_form":
             raise DensnavError(f"reference: {int(todo.sum())} initial conditions meet a hard "
                                "obstacle on the straight path; the closed form does not apply")
-        T_end = T if np.isfinite(T) else infinite_end([weight_of(tm) for tm in terms])
-        v, ok, _ = transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
-                              maxiter, margin, start_policies)
+        A, a, B = identify_linear(fields_fn, box)
+        if is_single_integrator(A, a, B):
+            T_end = T if np.isfinite(T) else infinite_end([weight_of(tm) for tm in terms])
+            v, ok, _ = transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
+                                  maxiter, margin, start_policies)
+        else:
+            meth[todo] = "held"
+            v, ok = held_reference(problem, X0[todo], A, a, B, dt=control_dt,
+                                   horizon=T if np.isfinite(T) else eval_horizon,
+                                   tail=not np.isfinite(T), n_window=n_window, maxiter=maxiter,
+                                   margin=margin, start_policies=start_policies)
         values[todo] = v
         feas[todo] = ok
     if not return_info:
         return values
     return ReferenceResult(values=values, method=meth.astype(str), feasible=feas, horizon=T,
                            settings={"method": method, "n_fine": n_fine, "growth": growth,
-                                     "n_gauss": n_gauss, "maxiter": maxiter, "margin": margin})
+                                     "n_gauss": n_gauss, "maxiter": maxiter, "margin": margin,
+                                     "control_dt": control_dt, "eval_horizon": eval_horizon,
+                                     "n_window": n_window})
 
 
 def closed_form_center(problem: Any, fields_fn: FieldsFn, T: float = np.inf

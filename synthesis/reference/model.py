@@ -104,3 +104,24 @@ def discretisation(A: np.ndarray, a: np.ndarray, B: np.ndarray
         return E[:n, :n], E[:n, n:n + m], E[:n, n + m]
 
     return disc
+
+
+def weighted_bases(terms: list[Any], X: np.ndarray, C: np.ndarray, grad: bool = True,
+                   fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per-row ``sum_i sum_q C[i, q] b_i(X[:, q])`` and its gradient in X (central
+    differences of step ``fd_step``; None when ``grad`` is False); X (R, Q, n), C (I, Q)."""
+    R, Q, n = X.shape
+    flat = X.reshape(-1, n)
+    val = np.zeros(R * Q)
+    g = np.zeros((R * Q, n)) if grad else None
+    for term, c in zip(terms, C, strict=True):
+        w = np.tile(c, R)
+        b = basis_of(term)
+        val += w * np.asarray(b(flat), dtype=float)
+        for j in range(n if grad else 0):
+            e = np.zeros(n)
+            e[j] = fd_step
+            g[:, j] += w * (np.asarray(b(flat + e), dtype=float)
+                            - np.asarray(b(flat - e), dtype=float)) / (2 * fd_step)
+    J = val.reshape(R, Q).sum(axis=1)
+    return J, None if g is None else g.reshape(R, Q, n)

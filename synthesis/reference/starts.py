@@ -56,25 +56,76 @@ def peak_of(terms: list[Any], box: Any, T: float) -> np.ndarray:
     return best_candidates(terms, box, np.asarray(wint))[0]
 
 
-def tracking_policy(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndarray,
-                     edges: np.ndarray, peaks: np.ndarray, gain: float = 5.0
-                     ) -> Policy | None:
-    """Saturated LQR tracking of the per-interval peak (``x' = A x + a + B u``); None when the
-    pair is not stabilisable. For the single integrator it is ``u = sat(gain (c(t) - x))``."""
+def lqr_gain(A: np.ndarray, B: np.ndarray, gain: float = 5.0) -> np.ndarray | None:
+    """(m, n) the LQR gain of ``x' = A x + B u`` with Q = I, R = I / gain^2 (None when the
+    pair is not stabilisable)."""
     n, m = B.shape
     try:
         P = scipy.linalg.solve_continuous_are(A, B, np.eye(n), np.eye(m) / gain**2)
     except (np.linalg.LinAlgError, ValueError):
         return None
-    Kfb = gain**2 * B.T @ P  # R^{-1} B^T P
-    # feedforward holding each peak (least squares where it is not an equilibrium)
-    U_ff = np.linalg.lstsq(B, -(peaks @ A.T + a).T, rcond=None)[0].T  # (K, m)
+    return gain**2 * B.T @ P  # R^{-1} B^T P
+
+
+def holding_input(A: np.ndarray, a: np.ndarray, B: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(K, m) the input holding each row of P (least squares where it is no equilibrium)."""
+    return np.linalg.lstsq(B, -(P @ A.T + a).T, rcond=None)[0].T
+
+
+def tracking_policy(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndarray,
+                     edges: np.ndarray, peaks: np.ndarray, gain: float = 5.0
+                     ) -> Policy | None:
+    """Saturated LQR tracking of the per-interval peak (``x' = A x + a + B u``); None when the
+    pair is not stabilisable. For the single integrator it is ``u = sat(gain (c(t) - x))``."""
+    Kfb = lqr_gain(A, B, gain)
+    if Kfb is None:
+        return None
+    U_ff = holding_input(A, a, B, peaks)
 
     def policy(X: np.ndarray, t: float) -> np.ndarray:
         k = int(np.clip(np.searchsorted(edges, t, side="right") - 1, 0, len(peaks) - 1))
         return saturate(U_ff[k] - (X - peaks[k]) @ Kfb.T, u_max)
 
     return policy
+
+
+def polyline_tracking(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.ndarray,
+                      points: np.ndarray, speed: float, gain: float = 5.0) -> Policy | None:
+    """Saturated LQR tracking of a point moving at ``speed`` along each row's polyline
+    ``points`` (R, P, n) (then parked at its end); rows are the batch's initial states in
+    order. None when the pair is not stabilisable."""
+    Kfb = lqr_gain(A, B, gain)
+    if Kfb is None:
+        return None
+    seg = np.diff(points, axis=1)  # (R, P - 1, n)
+    cum = np.concatenate([np.zeros((points.shape[0], 1)),
+                          np.cumsum(np.linalg.norm(seg, axis=2), axis=1)], axis=1)
+    rows = np.arange(points.shape[0])
+
+    def policy(X: np.ndarray, t: float) -> np.ndarray:
+        s = np.minimum(speed * t, cum[:, -1])
+        k = np.clip((cum[:, 1:] < s[:, None]).sum(1), 0, seg.shape[1] - 1)
+        length = cum[rows, k + 1] - cum[rows, k]
+        frac = np.where(length > 0, (s - cum[rows, k]) / np.where(length > 0, length, 1), 0.0)
+        target = points[rows, k] + np.clip(frac, 0, 1)[:, None] * seg[rows, k]
+        return saturate(holding_input(A, a, B, target) - (X - target) @ Kfb.T, u_max)
+
+    return policy
+
+
+def via_points(box: Any, hard: list[Any], peak: np.ndarray, per_dim: int = 11) -> np.ndarray:
+    """Candidate via points of detours round the hard sets: a grid of the coordinates in which
+    some hard set is narrower than the domain, the other coordinates at the peak's values."""
+    axes = np.zeros(box.n, dtype=bool)
+    for reg in hard:
+        k = reg.shape.n
+        bb = reg.bounding_box(box.leading(k))
+        axes[:k] |= bb.widths < box.widths[:k] * (1 - 1e-9)
+    sub = np.linspace(box.lo_array[axes], box.hi_array[axes], per_dim)  # (per_dim, n_axes)
+    mesh = np.stack(np.meshgrid(*sub.T, indexing="ij"), axis=-1).reshape(-1, int(axes.sum()))
+    V = np.repeat(peak[None], mesh.shape[0], axis=0)
+    V[:, axes] = mesh
+    return V
 
 
 def feedback_rollout(policy: Policy, A: np.ndarray, a: np.ndarray, B: np.ndarray,
@@ -169,18 +220,21 @@ def free_segments(A: np.ndarray, B: np.ndarray, hard: list[Any], grow: float,
     flat = P.reshape(-1, A.shape[1])
     hit = np.zeros(flat.shape[0], dtype=bool)
     for reg in hard:
-        hit |= reg.contains(flat, grow)
+        hit |= reg.contains(flat[:, :reg.shape.n], grow)
     return ~hit.reshape(A.shape[0], B.shape[0], samples).any(axis=2)
 
 
 def visibility_start(X0: np.ndarray, peak: np.ndarray, box: Any, hard: list[Any],
-                      u_max: np.ndarray, grow: float, per_dim: int = 11) -> np.ndarray:
+                      u_max: np.ndarray, grow: float, per_dim: int = 11,
+                      V: np.ndarray | None = None) -> np.ndarray:
     """Per row the fastest collision-free polyline x0 -> (<= 2 via points) -> peak, as
-    waypoints (R, 3, n) (padded with the peak); rows with no free polyline go straight."""
-    V = box.grid(per_dim)
+    waypoints (R, 3, n) (padded with the peak); rows with no free polyline go straight.
+    Travel time ``max_j |dx_j| / u_max_j`` (u_max (n,)); via points V (default the box's grid
+    of ``per_dim`` points per axis)."""
+    V = box.grid(per_dim) if V is None else V
     ok = np.ones(V.shape[0], dtype=bool)
     for reg in hard:
-        ok &= ~reg.contains(V, 2 * grow)
+        ok &= ~reg.contains(V[:, :reg.shape.n], 2 * grow)
     V = V[ok]
     R = X0.shape[0]
 

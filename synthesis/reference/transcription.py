@@ -18,13 +18,13 @@ import scipy.optimize
 from synthesis.reference.model import (
     FieldsFn,
     Policy,
-    basis_of,
     discretisation,
     hard_regions,
     identify_linear,
     is_single_integrator,
     objective_terms,
     weight_of,
+    weighted_bases,
 )
 from synthesis.reference.starts import (
     feedback_rollout,
@@ -100,23 +100,8 @@ def build_transcription(A: np.ndarray, a: np.ndarray, B: np.ndarray, edges: np.n
 def objective_and_grad(terms: list[Any], X: np.ndarray, t: np.ndarray, a: np.ndarray,
                         fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Per-row value sum_q a_q m(X_q, t_q) and dJ/dX; X (R, Q, n)."""
-    R, Q, n = X.shape
-    flat = X.reshape(-1, n)
-    val = np.zeros(R * Q)
-    grad = np.zeros((R * Q, n))
-    tt = np.tile(t, R)
-    for term in terms:
-        w = weight_of(term)(tt)
-        b = basis_of(term)
-        val += w * np.asarray(b(flat), dtype=float)
-        for j in range(n):
-            e = np.zeros(n)
-            e[j] = fd_step
-            grad[:, j] += w * (np.asarray(b(flat + e), dtype=float)
-                               - np.asarray(b(flat - e), dtype=float)) / (2 * fd_step)
-    aa = np.tile(a, R)
-    J = (aa * val).reshape(R, Q).sum(axis=1)
-    return J, (aa[:, None] * grad).reshape(R, Q, n)
+    C = np.stack([weight_of(tm)(t) * a for tm in terms])
+    return weighted_bases(terms, X, C, fd_step=fd_step)
 
 
 def interval_cap(terms: list[Any], per_period: int = 24) -> float:
