@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.integrate
 
 from densnav_data.errors import DensnavError
 from estimation.operators import double_integrator, single_integrator
@@ -160,14 +161,13 @@ def _rk4_objective(problem: NavigationProblem, fields, policy, X0: np.ndarray, T
 SUITE = Path(__file__).resolve().parents[1] / "synthesis" / "problems" / "suite"
 
 
-@pytest.mark.parametrize("name, horizon, dt", [("two-targets", 400.0, 0.025),
-                                               ("force-example2", 1500.0, 0.05)])
+@pytest.mark.parametrize("name, horizon, dt", [("two-targets", 400.0, 0.025)])
 def test_reference_is_not_below_the_proportional_feedback(name: str, horizon: float,
                                                           dt: float) -> None:
     """A feedback is one admissible open-loop input per state, so the reference must not fall
     below it. Regression: with 100 s input intervals the two-target reference (10.2 per state)
-    could not follow the swapping weights and sat 35 % below sat(5 (c(t) - x)) (15.7); on the
-    force robot the zero start left it at the initial state (15.5 vs 98.6). The tolerance is
+    could not follow the swapping weights and sat 35 % below sat(5 (c(t) - x)) (15.7) (the
+    force robot: :func:`test_held_reference_is_not_below_its_starts`). The tolerance is
     the tail beyond the RK4 horizon (< 1e-6 relative), RK4's error and the zero-order hold of
     0.05 s the reference runs feedbacks with (measured: the reference is above, by 0.1-0.2 %)."""
 
@@ -186,3 +186,126 @@ def test_interval_cap_resolves_the_fastest_weight() -> None:
     edges = _time_grid(500.0, 2.0, 30, 1.4, cap)
     assert np.diff(edges).max() <= cap * (1 + 1e-12) and edges[-1] == pytest.approx(500.0)
     assert _interval_cap(_example2().terms) == np.inf
+
+
+# ----------------------------------------------------------------- other dynamics (held inputs)
+def _damped_di_problem(objective: list, lo: list, hi: list) -> NavigationProblem:
+    return NavigationProblem.from_dict({
+        "name": "damped-di", "robot": "velocity", "equilibrium": [0.0] * len(lo), "u_max": 1.0,
+        "domain": {"lo": lo, "hi": hi},
+        "initial": {"kind": "uniform", "lo": [-0.1] * len(lo), "hi": [0.1] * len(lo)},
+        "objective": objective})
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.05])
+def test_held_reference_is_the_bang_bang_optimum_of_a_linear_objective(dt: float) -> None:
+    """q'' = u - q', |u| <= 1, J = int_0^10 w(t) q(t) dt with w = 4 e^{-t} - e^{-t/2}: J is
+    linear in the held inputs, J = J_free + sum_k g_k u_k, so the held optimum is
+    u_k = sign(g_k) (here +1 then -1 from t = 0.8 s) and J* = J_free + sum_k |g_k|, with
+    g_k = sum_j c_j dq_j/du_k from the closed-form step response
+    dq_j/du_k = dt - e^{-(t_j - t_k)} (e^{dt} - 1) (j > k) and c_j the trapezoid weights
+    times w(t_j). The reference must reach it up to rounding. Against the continuous-time
+    optimum J_cont = J_free + int |g(s)| ds, the held one errs at second order in dt
+    (trapezoid rule and the switch inside one period): the gap is at most dt^2 (measured
+    0.011 dt^2)."""
+    lin = {"kind": "polynomial", "powers": [[1, 0]], "coefficients": [1.0]}
+    p = _damped_di_problem([{"basis": lin, "weight": {"kind": "exp", "rate": 0.5,
+                                                      "amplitude": -1.0}},
+                            {"basis": lin, "weight": {"kind": "exp", "rate": 1.0,
+                                                      "amplitude": 4.0}}],
+                           [-20.0, -1.5], [20.0, 1.5])
+    T, q0 = 10.0, 0.3
+    t = dt * np.arange(int(round(T / dt)) + 1)
+
+    def w(s: np.ndarray) -> np.ndarray:
+        return 4.0 * np.exp(-s) - np.exp(-0.5 * s)
+
+    c = w(t) * dt
+    c[[0, -1]] *= 0.5
+    lag = t[None, :] - t[:-1, None]
+    g = np.where(lag > 1e-12, dt - np.exp(-lag) * np.expm1(dt), 0.0) @ c
+    assert g[0] > 0 > g[-1]  # the optimum switches
+    J_held = q0 * c.sum() + np.abs(g).sum()
+    r = reference_objective(p, np.array([[q0, 0.0]]), horizon=T, control_dt=dt,
+                            fields_fn=double_integrator(1, damping=1.0).fields,
+                            return_info=True)
+    assert list(r.method) == ["held"] and r.feasible.all()
+    np.testing.assert_allclose(r.values, J_held, rtol=1e-12)
+
+    def g_cont(s: float) -> float:
+        return scipy.integrate.quad(lambda x: w(x) * -np.expm1(-(x - s)), s, T)[0]
+
+    J_cont = (q0 * scipy.integrate.quad(w, 0.0, T)[0]
+              + scipy.integrate.quad(lambda s: abs(g_cont(s)), 0.0, T, points=[0.5, 1.0])[0])
+    assert abs(J_cont - J_held) <= dt**2
+
+
+def _held_value(problem: NavigationProblem, fields, policy, X0: np.ndarray, dt: float,
+                T: float, substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The evaluator's J of a feedback held for dt: RK4 (``substeps`` per period), trapezoid
+    at the control instants up to T, the frozen-state tail beyond; independent of the
+    reference's exact discretisation. Returns J (R,) and whether each rollout stayed out of
+    the hard sets at the control instants."""
+    n_steps = int(round(T / dt))
+    h = dt / substeps
+    X, t = X0.copy(), dt * np.arange(n_steps + 1)
+    m = np.zeros((X0.shape[0], n_steps + 1))
+
+    def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        F = fields(x)
+        return F[:, 0] + np.einsum("rj,rjn->rn", u, F[:, 1:])
+
+    def integrand(x: np.ndarray, k: int) -> np.ndarray:
+        return sum(tm.weight.value(t[k:k + 1])[0] * tm.basis(x) for tm in problem.terms)
+
+    m[:, 0] = integrand(X, 0)
+    clear = np.ones(X0.shape[0], dtype=bool)
+    for k in range(n_steps):
+        u = np.clip(policy(X, t[k]), -1.0, 1.0)
+        for _ in range(substeps):
+            k1 = f(X, u)
+            k2 = f(X + 0.5 * h * k1, u)
+            k3 = f(X + 0.5 * h * k2, u)
+            k4 = f(X + h * k3, u)
+            X = X + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        m[:, k + 1] = integrand(X, k + 1)
+        for reg in problem.unsafe:
+            clear &= ~reg.contains(X)
+    tail = sum(float(tm.weight.tail_integral(T)) * tm.basis(X) for tm in problem.terms)
+    return np.trapezoid(m, t, axis=1) + tail, clear
+
+
+def test_held_reference_at_rest_on_the_target_is_staying() -> None:
+    """From rest at the peak c of force-example2 the optimum is to stay: b = 1 throughout, so
+    J_ref is the trapezoid sum of e^{-0.01 t} at dt = 0.1 over 500 s plus e^{-5} / 0.01, which
+    is 1 / 0.01 up to the trapezoid rule's relative error (0.01 dt)^2 / 12 = 8.3e-8."""
+    p = NavigationProblem.from_toml(SUITE / "force-example2.toml")
+    c = np.array([[0.5, -0.5, 0.0, 0.0]])
+    r = reference_objective(p, c, fields_fn=double_integrator(2, damping=1.0).fields,
+                            return_info=True)
+    t = 0.1 * np.arange(5001)
+    expect = np.trapezoid(np.exp(-0.01 * t), t) + np.exp(-5.0) / 0.01
+    np.testing.assert_allclose(r.values, expect, rtol=1e-12)
+    assert abs(r.values[0] - 100.0) <= 100.0 * (0.01 * 0.1) ** 2 / 12 * 1.01
+
+
+@pytest.mark.parametrize("name", ["force-example2", "force-pillar"])
+def test_held_reference_is_not_below_its_starts(name: str) -> None:
+    """The reference is >= the evaluator's value of every feedback it was started from (the
+    baselines, whose held trajectories it runs exactly), to RK4's error (< 1e-9 relative at
+    0.01 s on this linear model); round the pillar every baseline that avoids it counts and
+    the reference is an admissible trajectory (it was 37 per state before, stuck behind the
+    pillar, where the detour costs ~0.1 % of the 98.6 of going straight). RK4 at 0.025 s errs
+    by < 1e-9 relative on this linear model (global error ~ T h^4 / 120 per unit of J)."""
+    p = NavigationProblem.from_toml(SUITE / f"{name}.toml")
+    X0 = p.initial.sample(np.random.default_rng(0), 2)
+    ops = double_integrator(2, damping=1.0)
+    pols = [make_baseline(b, p) for b in ("proportional", "potential-field",
+                                           "density-feedback")]
+    r = reference_objective(p, X0, fields_fn=ops.fields, start_policies=pols,
+                            return_info=True)
+    assert r.feasible.all()
+    assert np.all(r.values > 97.0)
+    for policy in pols:
+        J, clear = _held_value(p, ops.fields, policy, X0, 0.1, 500.0)
+        assert np.all(r.values[clear] >= J[clear] * (1 - 1e-9)), (r.values, J, clear)

@@ -106,22 +106,37 @@ def discretisation(A: np.ndarray, a: np.ndarray, B: np.ndarray
     return disc
 
 
+def basis_value_grad(b: Callable[[np.ndarray], np.ndarray], X: np.ndarray,
+                     fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """``b(X)`` (N,) and its gradient (N, n): in closed form for a Gaussian basis
+    (``amplitude exp(-scale ||x - c||^2)``), else by central differences of step ``fd_step``."""
+    val = np.asarray(b(X), dtype=float)
+    if getattr(b, "kind", None) == "gaussian":
+        return val, -2.0 * float(b.scale) * (X - b.center) * val[:, None]
+    g = np.empty_like(X)
+    for j in range(X.shape[1]):
+        e = np.zeros(X.shape[1])
+        e[j] = fd_step
+        g[:, j] = (np.asarray(b(X + e), dtype=float) - np.asarray(b(X - e), dtype=float)) / (
+            2 * fd_step)
+    return val, g
+
+
 def weighted_bases(terms: list[Any], X: np.ndarray, C: np.ndarray, grad: bool = True,
                    fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray | None]:
-    """Per-row ``sum_i sum_q C[i, q] b_i(X[:, q])`` and its gradient in X (central
-    differences of step ``fd_step``; None when ``grad`` is False); X (R, Q, n), C (I, Q)."""
+    """Per-row ``sum_i sum_q C[i, q] b_i(X[:, q])`` and its gradient in X
+    (:func:`basis_value_grad`; None when ``grad`` is False); X (R, Q, n), C (I, Q)."""
     R, Q, n = X.shape
     flat = X.reshape(-1, n)
     val = np.zeros(R * Q)
     g = np.zeros((R * Q, n)) if grad else None
     for term, c in zip(terms, C, strict=True):
         w = np.tile(c, R)
-        b = basis_of(term)
-        val += w * np.asarray(b(flat), dtype=float)
-        for j in range(n if grad else 0):
-            e = np.zeros(n)
-            e[j] = fd_step
-            g[:, j] += w * (np.asarray(b(flat + e), dtype=float)
-                            - np.asarray(b(flat - e), dtype=float)) / (2 * fd_step)
+        if g is None:
+            val += w * np.asarray(basis_of(term)(flat), dtype=float)
+            continue
+        v, gb = basis_value_grad(basis_of(term), flat, fd_step)
+        val += w * v
+        g += w[:, None] * gb
     J = val.reshape(R, Q).sum(axis=1)
     return J, None if g is None else g.reshape(R, Q, n)

@@ -97,6 +97,7 @@ def polyline_tracking(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.nda
     Kfb = lqr_gain(A, B, gain)
     if Kfb is None:
         return None
+    Bp = np.linalg.pinv(B)  # the holding input of a point, least squares
     seg = np.diff(points, axis=1)  # (R, P - 1, n)
     cum = np.concatenate([np.zeros((points.shape[0], 1)),
                           np.cumsum(np.linalg.norm(seg, axis=2), axis=1)], axis=1)
@@ -108,7 +109,7 @@ def polyline_tracking(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.nda
         length = cum[rows, k + 1] - cum[rows, k]
         frac = np.where(length > 0, (s - cum[rows, k]) / np.where(length > 0, length, 1), 0.0)
         target = points[rows, k] + np.clip(frac, 0, 1)[:, None] * seg[rows, k]
-        return saturate(holding_input(A, a, B, target) - (X - target) @ Kfb.T, u_max)
+        return saturate(-(target @ A.T + a) @ Bp.T - (X - target) @ Kfb.T, u_max)
 
     return policy
 
