@@ -3,8 +3,10 @@
 :func:`reference_objective` is the entry (:mod:`synthesis.reference.bound`): the closed form
 for the single integrator with a radial objective (:mod:`synthesis.reference.closed_form`),
 the direct transcription otherwise (:mod:`synthesis.reference.transcription`, started from the
-trajectories of :mod:`synthesis.reference.starts`); :func:`relaxation_bounds` reports a relaxed
-program's optimum beside what its feedback achieves (:mod:`synthesis.reference.report`).
+trajectories of :mod:`synthesis.reference.starts`), for dynamics other than ``x' = u`` in the
+closed loop's accounting, inputs held per control period (:mod:`synthesis.reference.held`);
+:func:`relaxation_bounds` reports a relaxed program's optimum beside what its feedback achieves
+(:mod:`synthesis.reference.report`).
 """
 
 from synthesis.reference.bound import (

@@ -5,7 +5,9 @@ For every initial state x0 the best trajectory under the same control bound (com
 hard safety constraints maximises ``J_ref(x0) = int_0^T sum_i w_i(t) b_i(x(t)) dt`` (T = None:
 infinity). No feedback can do better from x0, so ``J_achieved / J_reference`` is densnav's
 figure of merit. The closed form where it applies (:mod:`synthesis.reference.closed_form`),
-the direct transcription elsewhere (:mod:`synthesis.reference.transcription`). Probabilistic
+the direct transcription elsewhere (:mod:`synthesis.reference.transcription`; for dynamics
+other than ``x' = u`` with inputs held per control period in the evaluator's accounting,
+:mod:`synthesis.reference.held`). Probabilistic
 safety (gamma > 0) constrains the ensemble, not one trajectory: only hard obstacles enter.
 """
 
