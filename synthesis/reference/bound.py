@@ -94,8 +94,9 @@ def reference_objective(
         than ``x' = u``: the evaluator's ``eval_horizon`` plus the frozen-state tail).
     fields_fn
         Vector fields ``X -> (N, m+1, n)`` of ``x' = f_0 + sum_j f_j u_j``; default: the single
-        integrator for the ``velocity`` robot. The transcription needs them linear
-        (``f_0`` affine, ``f_j`` constant).
+        integrator for the ``velocity`` robot. Linear fields (``f_0`` affine, ``f_j``
+        constant) are optimised; with nonlinear ones the reference is the best held start
+        (:func:`synthesis.reference.held.held_reference`).
     method
         ``"auto"`` (closed form where valid, transcription elsewhere), ``"closed_form"``
         (error where it is not valid) or ``"transcription"`` (always transcribe; used to test
@@ -124,8 +125,7 @@ def reference_objective(
     Raises
     ------
     DensnavError
-        Wrong shape of X0, unknown method, non-linear dynamics for the transcription, or
-        non-decaying weights with an infinite horizon.
+        Wrong shape of X0, unknown method, or non-decaying weights with an infinite horizon.
     """
     box = problem.box
     X0 = np.asarray(X0, dtype=float)
@@ -154,14 +154,17 @@ def reference_objective(
         if method == "closed_form":
             raise DensnavError(f"reference: {int(todo.sum())} initial conditions meet a hard "
                                "obstacle on the straight path; the closed form does not apply")
-        A, a, B = identify_linear(fields_fn, box)
-        if is_single_integrator(A, a, B):
+        try:
+            linear: tuple | None = identify_linear(fields_fn, box)
+        except DensnavError:  # nonlinear drift or input fields: the held starts only
+            linear = None
+        if linear is not None and is_single_integrator(*linear):
             T_end = T if np.isfinite(T) else infinite_end([weight_of(tm) for tm in terms])
             v, ok, _ = transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
                                   maxiter, margin, start_policies)
         else:
             meth[todo] = "held"
-            v, ok = held_reference(problem, X0[todo], A, a, B, dt=control_dt,
+            v, ok = held_reference(problem, X0[todo], fields_fn, linear, dt=control_dt,
                                    horizon=T if np.isfinite(T) else eval_horizon,
                                    tail=not np.isfinite(T), n_window=n_window, maxiter=maxiter,
                                    margin=margin, start_policies=start_policies)
@@ -183,7 +186,10 @@ def closed_form_center(problem: Any, fields_fn: FieldsFn, T: float = np.inf
     >= 0 on [0, min(T, 1e4)]), else None."""
     box = problem.box
     terms = objective_terms(problem)
-    if not is_single_integrator(*identify_linear(fields_fn, box)):
+    try:
+        if not is_single_integrator(*identify_linear(fields_fn, box)):
+            return None
+    except DensnavError:  # not linear
         return None
     centers = [radial_center(tm, box) for tm in terms]
     if any(c is None for c in centers):

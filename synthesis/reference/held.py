@@ -17,7 +17,7 @@ admissible trajectory's value (checked at every control instant).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -25,10 +25,13 @@ import scipy.optimize
 
 from synthesis.actuation import saturate
 from synthesis.reference.model import (
+    FieldsFn,
     Policy,
     discretisation,
     hard_regions,
+    linearise,
     objective_terms,
+    rk4_step,
     weight_of,
     weighted_bases,
 )
@@ -58,40 +61,96 @@ def held_coefficients(terms: list[Any], dt: float, N: int, tail: bool = True) ->
     return C
 
 
-def held_rollout(policy: Policy, E: np.ndarray, G: np.ndarray, g: np.ndarray,
-                 u_max: np.ndarray, X0: np.ndarray, dt: float, N: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """A feedback in the closed loop's zero-order hold, ``u_k = sat(policy(x_k, t_k))`` held
-    over ``[t_k, t_k + dt)``; returns the inputs (R, N, m) and the states (R, N + 1, n)."""
-    R, n = X0.shape
-    m = G.shape[1]
-    U = np.zeros((R, N, m))
-    X = np.zeros((R, N + 1, n))
-    X[:, 0] = X0
+Step = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def linear_step(E: np.ndarray, G: np.ndarray, g: np.ndarray) -> Step:
+    """The exact held step ``x E^T + u G^T + g`` of linear dynamics (rows of samples)."""
     Et, Gt = E.T, G.T
+    return lambda X, U: X @ Et + U @ Gt + g
+
+
+def held_rollout(policy: Policy, step: Step, u_max: np.ndarray, X0: np.ndarray, dt: float,
+                 N: int) -> tuple[np.ndarray, np.ndarray]:
+    """A feedback in the closed loop's zero-order hold, ``u_k = sat(policy(x_k, t_k))`` held
+    over ``[t_k, t_k + dt)`` (``step``: one period); returns the inputs (R, N, m) and the
+    states (R, N + 1, n)."""
+    R, m = X0.shape[0], u_max.shape[0]
+    U = np.zeros((R, N, m))
+    X = np.zeros((R, N + 1, X0.shape[1]))
+    X[:, 0] = X0
     for k in range(N):
         u = saturate(np.asarray(policy(X[:, k], k * dt), dtype=float).reshape(R, m), u_max)
         U[:, k] = u
-        X[:, k + 1] = X[:, k] @ Et + u @ Gt + g
+        X[:, k + 1] = step(X[:, k], u)
     return U, X
 
 
-class HeldTranscription:
-    """One batch of initial states in the evaluator's accounting: the window's states as a
-    linear map of its inputs, the continuation after it, the penalty of leaving the domain or
-    entering a hard set, the local optimiser, and the best admissible value per state so far.
+class HeldAccount:
+    """The evaluator's accounting of a batch of trajectories (R, N + 1, n): value, admissibility
+    (the domain and the hard sets at every control instant), the best value per state so far.
 
     Parameters
     ----------
     problem
         The navigation problem (box, u_max, terms, unsafe).
+    R, m
+        Initial states in the batch and inputs of the model.
+    dt, horizon, tail
+        The control period, the evaluator's horizon T (N = round(T / dt) periods) and whether
+        the frozen-state tail beyond T counts (the infinite-horizon objective).
+    """
+
+    def __init__(self, problem: Any, R: int, m: int, dt: float, horizon: float,
+                 tail: bool = True) -> None:
+        self.box, self.R, self.m = problem.box, R, m
+        self.n = self.box.n
+        self.terms = objective_terms(problem)
+        self.hard = hard_regions(problem)
+        self.u_vec = problem.u_max_vector(m)
+        self.dt = float(dt)
+        self.N = max(1, int(round(horizon / dt)))
+        self.C = held_coefficients(self.terms, self.dt, self.N, tail)
+        self.best_val = np.full(R, -np.inf)  # admissible
+        self.best_any = np.full(R, -np.inf)
+
+    def admissible(self, X: np.ndarray) -> np.ndarray:
+        """(R,) trajectories inside the domain and outside every hard set at every instant."""
+        flat = X.reshape(-1, self.n)
+        ok = self.box.contains(flat, grow=1e-6)
+        for reg in self.hard:
+            ok &= ~np.asarray(reg.contains(flat[:, :reg.shape.n]))
+        return ok.reshape(self.R, -1).all(1)
+
+    def value(self, X: np.ndarray) -> np.ndarray:
+        """(R,) the evaluator's J of the trajectories X (R, N + 1, n)."""
+        return weighted_bases(self.terms, X, self.C, grad=False)[0]
+
+    def keep_better(self, X: np.ndarray) -> None:
+        """Keep X's value per state where it beats the best so far (admissible and any)."""
+        J, ok = self.value(X), self.admissible(X)
+        self.best_val[:] = np.where(ok & (J > self.best_val), J, self.best_val)
+        self.best_any[:] = np.maximum(J, self.best_any)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(values, feasible): the best admissible value per state, else the best value."""
+        feas = np.isfinite(self.best_val)
+        return np.where(feas, self.best_val, self.best_any), feas
+
+
+class HeldTranscription(HeldAccount):
+    """Linear dynamics in the evaluator's accounting (:class:`HeldAccount`): the window's
+    states as a linear map of its inputs, the continuation after it, the penalty of leaving the
+    domain or entering a hard set and the local optimiser.
+
+    Parameters
+    ----------
+    problem, dt, horizon, tail
+        As for :class:`HeldAccount`.
     X0
         (R, n) initial states.
     A, a, B
         The dynamics ``x' = A x + a + B u``.
-    dt, horizon, tail
-        The control period, the evaluator's horizon T (N = round(T / dt) periods) and whether
-        the frozen-state tail beyond T counts (the infinite-horizon objective).
     n_window
         Periods whose inputs the optimiser moves (capped at N).
     margin
@@ -101,17 +160,10 @@ class HeldTranscription:
     def __init__(self, problem: Any, X0: np.ndarray, A: np.ndarray, a: np.ndarray,
                  B: np.ndarray, dt: float, horizon: float, n_window: int, margin: float,
                  tail: bool = True) -> None:
-        self.box, self.X0, self.margin = problem.box, X0, margin
-        self.terms = objective_terms(problem)
-        self.hard = hard_regions(problem)
-        n, m = B.shape
-        self.n, self.m, self.R = n, m, X0.shape[0]
-        self.u_vec = problem.u_max_vector(m)
-        self.dt = float(dt)
-        self.N = max(1, int(round(horizon / dt)))
+        super().__init__(problem, X0.shape[0], B.shape[1], dt, horizon, tail)
+        self.X0, self.margin, n = X0, margin, self.n
         self.W = min(self.N, int(n_window))
         self.E, self.G, self.g = discretisation(A, a, B)(self.dt)
-        self.C = held_coefficients(self.terms, self.dt, self.N, tail)
         self.pen_w = np.full(self.N + 1, self.dt)
         self._window_map()
         # E^k, k = 1 .. N - W: the states after the window from the state at its end
@@ -121,8 +173,6 @@ class HeldTranscription:
             Pk = self.E @ Pk
             Phi[k] = Pk
         self.Phi = Phi
-        self.best_val = np.full(self.R, -np.inf)  # admissible
-        self.best_any = np.full(self.R, -np.inf)
 
     def _window_map(self) -> None:
         """``x_k = free_k + S_k u`` for k = 1..W (S flattened to (W n, W m))."""
@@ -172,29 +222,6 @@ class HeldTranscription:
             g[:, :k] += 2 * (pw * v)[:, None] * dg
         return val.reshape(self.R, -1).sum(1), g.reshape(X.shape)
 
-    def admissible(self, X: np.ndarray) -> np.ndarray:
-        """(R,) trajectories inside the domain and outside every hard set at every instant."""
-        flat = X.reshape(-1, self.n)
-        ok = self.box.contains(flat, grow=1e-6)
-        for reg in self.hard:
-            ok &= ~np.asarray(reg.contains(flat[:, :reg.shape.n]))
-        return ok.reshape(self.R, -1).all(1)
-
-    def value(self, X: np.ndarray) -> np.ndarray:
-        """(R,) the evaluator's J of the trajectories X (R, N + 1, n)."""
-        return weighted_bases(self.terms, X, self.C, grad=False)[0]
-
-    def keep_better(self, X: np.ndarray) -> None:
-        """Keep X's value per state where it beats the best so far (admissible and any)."""
-        J, ok = self.value(X), self.admissible(X)
-        self.best_val[:] = np.where(ok & (J > self.best_val), J, self.best_val)
-        self.best_any[:] = np.maximum(J, self.best_any)
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        """(values, feasible): the best admissible value per state, else the best value."""
-        feas = np.isfinite(self.best_val)
-        return np.where(feas, self.best_val, self.best_any), feas
-
     def local_optimum(self, U0: np.ndarray, d: np.ndarray, mu: float, maxiter: int
                       ) -> np.ndarray:
         """L-BFGS-B from the window inputs U0 (R, W m) on -J + mu x penalty, |u_j| <= u_max."""
@@ -237,7 +264,9 @@ def held_starts(A: np.ndarray, a: np.ndarray, B: np.ndarray, problem: Any, X0: n
     """The feedbacks whose held trajectories start the optimiser: the zero input, the saturated
     LQR tracking of the instantaneous peak of m(x, t), with hard sets the LQR tracking of the
     fastest collision-free polylines to the objective's peak through <= 2 via points (two
-    clearances, two speeds: 0.25 and 0.5 u_max per second), and every given feedback."""
+    clearances, two speeds: 0.25 and 0.5 u_max per second), and every given feedback. The LQR
+    laws are designed on ``x' = A x + a + B u`` (the dynamics, or their linearisation at the
+    peak)."""
     box, terms, hard = problem.box, objective_terms(problem), hard_regions(problem)
     u_vec = problem.u_max_vector(B.shape[1])
     span = float(np.max(box.widths)) / float(u_vec.min())
@@ -258,25 +287,37 @@ def held_starts(A: np.ndarray, a: np.ndarray, B: np.ndarray, problem: Any, X0: n
     return [p for p in policies if p is not None] + list(start_policies)
 
 
-def held_reference(problem: Any, X0: np.ndarray, A: np.ndarray, a: np.ndarray, B: np.ndarray,
-                   *, dt: float, horizon: float, tail: bool, n_window: int, maxiter: int,
-                   margin: float, start_policies: Sequence[Policy] = ()
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def held_reference(problem: Any, X0: np.ndarray, fields_fn: FieldsFn,
+                   linear: tuple[np.ndarray, np.ndarray, np.ndarray] | None, *, dt: float,
+                   horizon: float, tail: bool, n_window: int, maxiter: int, margin: float,
+                   start_policies: Sequence[Policy] = ()) -> tuple[np.ndarray, np.ndarray]:
     """Best admissible value per row of X0 in the evaluator's accounting (values, feasible).
 
-    Every start (:func:`held_starts`) is run as the closed loop runs it and is a value itself;
-    per state the best admissible start (else the best start) is refined by the penalty
-    continuation mu = 1e2 .. 1e6 (without hard sets, where only the domain is penalised:
-    1e4, 1e6), L-BFGS-B with at most ``maxiter`` iterations per stage."""
-    ht = HeldTranscription(problem, X0, A, a, B, dt, horizon, n_window, margin, tail)
-    best_U = np.zeros((ht.R, ht.N, ht.m))
-    score = np.full(ht.R, -np.inf)
-    for policy in held_starts(A, a, B, problem, X0, horizon, margin, start_policies):
-        U, X = held_rollout(policy, ht.E, ht.G, ht.g, ht.u_vec, X0, ht.dt, ht.N)
-        J, ok = ht.value(X), ht.admissible(X)
-        ht.keep_better(X)
+    Every start (:func:`held_starts`) is run as the closed loop runs it and is a value itself.
+    With ``linear = (A, a, B)`` (the exact dynamics) the best admissible start per state (else
+    the best start) is refined by the penalty continuation mu = 1e2 .. 1e6 (without hard sets,
+    where only the domain is penalised: 1e4, 1e6), L-BFGS-B with at most ``maxiter``
+    iterations per stage. Without (nonlinear drift) the starts run by RK4 (4 steps per period)
+    and the best of them is the value: no refinement."""
+    T = horizon
+    if linear is None:
+        peak = peak_of(objective_terms(problem), problem.box, T)
+        A, a, B = linearise(fields_fn, peak)
+        acc = HeldAccount(problem, X0.shape[0], B.shape[1], dt, T, tail)
+        step = rk4_step(fields_fn, acc.dt)
+    else:
+        A, a, B = linear
+        acc = HeldTranscription(problem, X0, A, a, B, dt, T, n_window, margin, tail)
+        step = linear_step(acc.E, acc.G, acc.g)
+    best_U = np.zeros((acc.R, acc.N, acc.m))
+    score = np.full(acc.R, -np.inf)
+    for policy in held_starts(A, a, B, problem, X0, T, margin, start_policies):
+        U, X = held_rollout(policy, step, acc.u_vec, X0, acc.dt, acc.N)
+        J, ok = acc.value(X), acc.admissible(X)
+        acc.keep_better(X)
         s = np.where(ok, J, J - 1e12)  # admissible starts first
         better = s > score
         best_U[better], score[better] = U[better], s[better]
-    ht.refine(best_U, [1e2, 1e3, 1e4, 1e5, 1e6] if ht.hard else [1e4, 1e6], maxiter)
-    return ht.result()
+    if isinstance(acc, HeldTranscription):
+        acc.refine(best_U, [1e2, 1e3, 1e4, 1e5, 1e6] if acc.hard else [1e4, 1e6], maxiter)
+    return acc.result()

@@ -140,3 +140,35 @@ def weighted_bases(terms: list[Any], X: np.ndarray, C: np.ndarray, grad: bool = 
         g += w[:, None] * gb
     J = val.reshape(R, Q).sum(axis=1)
     return J, None if g is None else g.reshape(R, Q, n)
+
+
+def linearise(fields_fn: FieldsFn, x: np.ndarray, eps: float = 1e-6
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x' ~ A x + a + B u`` about the point x (n,) (central differences of the drift; the
+    input fields at x); exact for linear dynamics."""
+    n = x.shape[0]
+    P = np.vstack([x, x + eps * np.eye(n), x - eps * np.eye(n)])
+    F = np.asarray(fields_fn(P), dtype=float)
+    A = ((F[1:n + 1, 0, :] - F[n + 1:, 0, :]) / (2 * eps)).T
+    return A, F[0, 0, :] - A @ x, F[0, 1:, :].T
+
+
+def rk4_step(fields_fn: FieldsFn, dt: float, substeps: int = 4
+             ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``(X (R, n), U (R, m)) -> X(t + dt)`` under the held input by ``substeps`` RK4 steps of
+    ``x' = f_0(x) + sum_j f_j(x) u_j``."""
+    h = dt / substeps
+
+    def f(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        F = np.asarray(fields_fn(X), dtype=float)
+        return F[:, 0] + np.einsum("rj,rjn->rn", U, F[:, 1:])
+
+    def step(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        for _ in range(substeps):
+            k1 = f(X, U)
+            k2 = f(X + 0.5 * h * k1, U)
+            k3 = f(X + 0.5 * h * k2, U)
+            X = X + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + f(X + h * k3, U))
+        return X
+
+    return step
