@@ -10,6 +10,7 @@ import scipy.integrate
 
 from densnav_data.errors import DensnavError
 from estimation.operators import double_integrator, single_integrator
+from synthesis.actuation import analytic_operators
 from synthesis.baselines import make_baseline
 from synthesis.problem import NavigationProblem
 from synthesis.reference import (
@@ -17,6 +18,8 @@ from synthesis.reference import (
     reference_objective,
     relaxation_bounds,
 )
+from synthesis.reference.held import held_reference
+from synthesis.reference.model import identify_linear
 from synthesis.reference.transcription import interval_cap as _interval_cap
 from synthesis.reference.transcription import time_grid as _time_grid
 from synthesis.rollout import integrate_rk4, monte_carlo_objective
@@ -241,9 +244,9 @@ def test_held_reference_is_the_bang_bang_optimum_of_a_linear_objective(dt: float
 
 
 def _held_value(problem: NavigationProblem, fields, policy, X0: np.ndarray, dt: float,
-                T: float, substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                T: float, substeps: int = 4, tail: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The evaluator's J of a feedback held for dt: RK4 (``substeps`` per period), trapezoid
-    at the control instants up to T, the frozen-state tail beyond; independent of the
+    at the control instants up to T, the frozen-state tail beyond (``tail``); independent of the
     reference's exact discretisation. Returns J (R,) and whether each rollout stayed out of
     the hard sets at the control instants."""
     n_steps = int(round(T / dt))
@@ -271,8 +274,8 @@ def _held_value(problem: NavigationProblem, fields, policy, X0: np.ndarray, dt: 
         m[:, k + 1] = integrand(X, k + 1)
         for reg in problem.unsafe:
             clear &= ~reg.contains(X)
-    tail = sum(float(tm.weight.tail_integral(T)) * tm.basis(X) for tm in problem.terms)
-    return np.trapezoid(m, t, axis=1) + tail, clear
+    rest = sum(float(tm.weight.tail_integral(T)) * tm.basis(X) for tm in problem.terms)
+    return np.trapezoid(m, t, axis=1) + (rest if tail else 0.0), clear
 
 
 def test_held_reference_at_rest_on_the_target_is_staying() -> None:
@@ -309,3 +312,33 @@ def test_held_reference_is_not_below_its_starts(name: str) -> None:
     for policy in pols:
         J, clear = _held_value(p, ops.fields, policy, X0, 0.1, 500.0)
         assert np.all(r.values[clear] >= J[clear] * (1 - 1e-9)), (r.values, J, clear)
+
+
+def test_held_reference_with_nonlinear_drift_is_its_best_start() -> None:
+    """Nonlinear drift (the vortex current, x' = w(x) + u): no refinement, the value is the
+    best held start, so >= the proportional law's evaluator value (the test's own RK4 at 8
+    steps per period against the reference's 4: RK4 errs by < 1e-7 relative at 0.025 s on
+    this smooth field). The same route on a linear model (force-example2) stays below the
+    refined one, which only adds to its starts. Over [0, 100 s] (the flow problems' horizon;
+    ``horizon=100``: no tail) to keep the RK4 loops short."""
+    p = NavigationProblem.from_toml(SUITE / "flow-vortex.toml")
+    X0 = p.initial.sample(np.random.default_rng(0), 2)
+    ops = analytic_operators(p)
+    pd = make_baseline("proportional", p)
+    r = reference_objective(p, X0, horizon=100.0, fields_fn=ops.fields, start_policies=[pd],
+                            return_info=True)
+    assert list(r.method) == ["held", "held"] and r.feasible.all()
+    J_pd, _ = _held_value(p, ops.fields, pd, X0, 0.1, 100.0, substeps=8, tail=False)
+    assert np.all(r.values >= J_pd * (1 - 1e-7)), (r.values, J_pd)
+
+    p = NavigationProblem.from_toml(SUITE / "force-example2.toml")
+    X0 = p.initial.sample(np.random.default_rng(0), 2)
+    fields = double_integrator(2, damping=1.0).fields
+    pd = make_baseline("proportional", p)
+    kw = {"dt": 0.1, "horizon": 100.0, "tail": False, "n_window": 400, "maxiter": 200,
+          "margin": 0.01, "start_policies": [pd]}
+    starts_only, _ = held_reference(p, X0, fields, None, **kw)
+    refined, _ = held_reference(p, X0, fields, identify_linear(fields, p.box), **kw)
+    J_pd, _ = _held_value(p, fields, pd, X0, 0.1, 100.0, tail=False)
+    assert np.all(starts_only >= J_pd * (1 - 1e-9))
+    assert np.all(refined >= starts_only * (1 - 1e-9))
