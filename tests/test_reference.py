@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.integrate
+import scipy.sparse
+import scipy.sparse.linalg
 
 from densnav_data.errors import DensnavError
 from estimation.operators import double_integrator, single_integrator
@@ -342,3 +344,59 @@ def test_held_reference_with_nonlinear_drift_is_its_best_start() -> None:
     J_pd, _ = _held_value(p, fields, pd, X0, 0.1, 100.0, tail=False)
     assert np.all(starts_only >= J_pd * (1 - 1e-9))
     assert np.all(refined >= starts_only * (1 - 1e-9))
+
+
+def _policy_iteration_value(dt: float, lam: float, scale: float, nq: int, nv: int,
+                            levels: int = 41) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discounted DP of ``q'' = u - q'`` on (q, v) in [-1, 1] x [-1.5, 1.5], held inputs on
+    ``levels`` values in [-1, 1], reward ``dt exp(-scale (q^2 + v^2))`` per period, discount
+    e^{-lam dt}, bilinear interpolation on an nq x nv grid; policy iteration to a fixed point.
+    Returns the grids and V (nq, nv) = max sum_k e^{-lam t_k} dt b(x_k)."""
+    qg, vg = np.linspace(-1.0, 1.0, nq), np.linspace(-1.5, 1.5, nv)
+    P = np.stack(np.meshgrid(qg, vg, indexing="ij"), axis=-1).reshape(-1, 2)
+    E = np.array([[1.0, -np.expm1(-dt)], [0.0, np.exp(-dt)]])  # exact held step
+    G = np.array([dt + np.expm1(-dt), -np.expm1(-dt)])
+    b = np.exp(-scale * (P**2).sum(1))
+
+    def interp(X: np.ndarray) -> scipy.sparse.csr_matrix:
+        fq = (np.clip(X[:, 0], -1, 1) + 1) / 2 * (nq - 1)
+        fv = (np.clip(X[:, 1], -1.5, 1.5) + 1.5) / 3 * (nv - 1)
+        i, j = np.minimum(fq.astype(int), nq - 2), np.minimum(fv.astype(int), nv - 2)
+        a, c = fq - i, fv - j
+        cols = np.stack([i * nv + j, (i + 1) * nv + j, i * nv + j + 1, (i + 1) * nv + j + 1], 1)
+        w = np.stack([(1 - a) * (1 - c), a * (1 - c), (1 - a) * c, a * c], 1)
+        return scipy.sparse.csr_matrix((w.ravel(), (np.repeat(np.arange(len(X)), 4),
+                                                    cols.ravel())), shape=(len(X), nq * nv))
+
+    Ms = [interp(P @ E.T + u * G) for u in np.linspace(-1.0, 1.0, levels)]
+    pol = np.full(len(P), levels // 2)
+    eye = scipy.sparse.identity(len(P), format="csr")
+    for _ in range(50):
+        Pm = sum(scipy.sparse.diags((pol == k).astype(float)) @ M for k, M in enumerate(Ms))
+        V = scipy.sparse.linalg.spsolve((eye - np.exp(-lam * dt) * Pm).tocsc(), dt * b)
+        cand = np.stack([M @ V for M in Ms], axis=1)
+        rows = np.arange(len(P))
+        new = np.where(cand.max(1) > cand[rows, pol] + 1e-12, cand.argmax(1), pol)
+        if np.array_equal(new, pol):
+            break
+        pol = new
+    return qg, vg, V.reshape(nq, nv)
+
+
+def test_held_reference_matches_dynamic_programming_on_the_1d_force_robot() -> None:
+    """The 1-D force robot from rest at q0 = 1 and 0.5 to b = exp(-2 (q^2 + v^2)),
+    w = e^{-0.01 t}: the open-loop optimum is the DP value (deterministic), here by policy
+    iteration on a 201 x 151 grid. J = V(x0) - dt b(x0) / 2 (the trapezoid's half weight at
+    t = 0); the held accounting's 500 s plus frozen tail differs from the infinite sum by
+    e^{-5} (0.01 dt / 2) / 0.01 = 3e-4 (3e-6 relative). The DP's bilinear error, measured by
+    halving the grid spacing (401 x 301): +1.2e-5 relative at q0 = 1; the reference's
+    local-optimum gap below DP was measured 3e-5. Tolerance 1e-4 relative, both ways."""
+    qg, vg, V = _policy_iteration_value(0.1, 0.01, 2.0, 201, 151)
+    gauss = {"kind": "gaussian", "center": [0.0, 0.0], "scale": 2.0}
+    p = _damped_di_problem([{"basis": gauss, "weight": {"kind": "exp", "rate": 0.01}}],
+                           [-1.0, -1.5], [1.0, 1.5])
+    q0 = np.array([1.0, 0.5])
+    J_dp = np.interp(q0, qg, V[:, vg.size // 2]) - 0.05 * np.exp(-2.0 * q0**2)
+    r = reference_objective(p, np.stack([q0, np.zeros(2)], axis=1),
+                            fields_fn=double_integrator(1, damping=1.0).fields)
+    np.testing.assert_allclose(r, J_dp, rtol=1e-4)

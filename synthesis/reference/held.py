@@ -199,17 +199,18 @@ class HeldTranscription(HeldAccount):
             d[:, k] = x
         return d
 
-    def states(self, Uw: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Window inputs (R, W m) and continuation d -> states (R, N + 1, n)."""
-        Xw = (self.free + Uw @ self.S_flat.T).reshape(self.R, self.W, self.n)
+    def states(self, Uw: np.ndarray, d: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
+        """Window inputs (R', W m) and continuation d (R', N - W, n) of the batch's ``rows``
+        -> states (R', N + 1, n)."""
+        Xw = (self.free[rows] + Uw @ self.S_flat.T).reshape(Uw.shape[0], self.W, self.n)
         Xt = np.einsum("kij,rj->rki", self.Phi, Xw[:, -1]) + d
-        return np.concatenate([self.X0[:, None], Xw, Xt], axis=1)
+        return np.concatenate([self.X0[rows][:, None], Xw, Xt], axis=1)
 
     def violation(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-row penalty ``sum_k dt viol_k^2`` (domain, hard sets grown by the margin) and its
         gradient in X."""
         flat = X.reshape(-1, self.n)
-        pw = np.tile(self.pen_w, self.R)
+        pw = np.tile(self.pen_w, X.shape[0])
         up = np.maximum(flat - self.box.hi_array, 0)
         dn = np.maximum(self.box.lo_array - flat, 0)
         val = pw * ((up**2).sum(1) + (dn**2).sum(1))
@@ -220,33 +221,37 @@ class HeldTranscription(HeldAccount):
             v = np.maximum(depth + self.margin, 0.0)
             val += pw * v**2
             g[:, :k] += 2 * (pw * v)[:, None] * dg
-        return val.reshape(self.R, -1).sum(1), g.reshape(X.shape)
+        return val.reshape(X.shape[0], -1).sum(1), g.reshape(X.shape)
 
     def local_optimum(self, U0: np.ndarray, d: np.ndarray, mu: float, maxiter: int
                       ) -> np.ndarray:
-        """L-BFGS-B from the window inputs U0 (R, W m) on -J + mu x penalty, |u_j| <= u_max."""
-        R, W, n = self.R, self.W, self.n
+        """L-BFGS-B from the window inputs U0 (R, W m) on -J + mu x penalty, |u_j| <= u_max,
+        one initial state at a time (the states' problems are independent: a joint run would
+        share one line search and one iteration budget among them)."""
+        W, n = self.W, self.n
+        bounds = list(zip(np.tile(-self.u_vec, W), np.tile(self.u_vec, W), strict=True))
+        out = np.empty_like(U0)
+        for r in range(self.R):
+            rows = slice(r, r + 1)
 
-        def f(z: np.ndarray) -> tuple[float, np.ndarray]:
-            U = z.reshape(R, -1)
-            X = self.states(U, d)
-            J, gX = weighted_bases(self.terms, X, self.C)
-            gX = -gX
-            total = -J.sum()
-            if mu > 0:
-                pv, gp = self.violation(X)
-                total += mu * pv.sum()
-                gX += mu * gp
-            gw = gX[:, 1:W + 1].copy()
-            gw[:, -1] += np.einsum("kij,rki->rj", self.Phi, gX[:, W + 1:])
-            return float(total), (gw.reshape(R, W * n) @ self.S_flat).ravel()
+            def f(z: np.ndarray, rows: slice = rows) -> tuple[float, np.ndarray]:
+                X = self.states(z[None], d[rows], rows)
+                J, gX = weighted_bases(self.terms, X, self.C)
+                gX = -gX
+                total = -J.sum()
+                if mu > 0:
+                    pv, gp = self.violation(X)
+                    total += mu * pv.sum()
+                    gX += mu * gp
+                gw = gX[:, 1:W + 1].copy()
+                gw[:, -1] += np.einsum("kij,rki->rj", self.Phi, gX[:, W + 1:])
+                return float(total), (gw.reshape(1, W * n) @ self.S_flat).ravel()
 
-        bounds = list(zip(np.tile(-self.u_vec, R * W), np.tile(self.u_vec, R * W),
-                          strict=True))
-        res = scipy.optimize.minimize(f, U0.ravel(), jac=True, method="L-BFGS-B", bounds=bounds,
-                                      options={"maxiter": maxiter, "ftol": 1e-15,
-                                               "gtol": 1e-10})
-        return res.x.reshape(R, W * self.m)
+            res = scipy.optimize.minimize(f, U0[r], jac=True, method="L-BFGS-B", bounds=bounds,
+                                          options={"maxiter": maxiter, "ftol": 1e-15,
+                                                   "gtol": 1e-10})
+            out[r] = res.x
+        return out
 
     def refine(self, U_full: np.ndarray, mus: Sequence[float], maxiter: int) -> None:
         """The penalty continuation from the held inputs U_full (R, N, m); keeps the start's
