@@ -389,8 +389,10 @@ def test_held_reference_matches_dynamic_programming_on_the_1d_force_robot() -> N
     iteration on a 201 x 151 grid. J = V(x0) - dt b(x0) / 2 (the trapezoid's half weight at
     t = 0); the held accounting's 500 s plus frozen tail differs from the infinite sum by
     e^{-5} (0.01 dt / 2) / 0.01 = 3e-4 (3e-6 relative). The DP's bilinear error, measured by
-    halving the grid spacing (401 x 301): +1.2e-5 relative at q0 = 1; the reference's
-    local-optimum gap below DP was measured 3e-5. Tolerance 1e-4 relative, both ways."""
+    halving the grid spacing (401 x 301): +1.2e-5 relative at q0 = 1 (the interpolation
+    smooths the optimum away, so DP converges from below); measured, the reference is above
+    this DP by 1.7e-5 and above the 401 x 301 one by 5e-6 (q0 = 1). Tolerance 1e-4 relative,
+    both ways."""
     qg, vg, V = _policy_iteration_value(0.1, 0.01, 2.0, 201, 151)
     gauss = {"kind": "gaussian", "center": [0.0, 0.0], "scale": 2.0}
     p = _damped_di_problem([{"basis": gauss, "weight": {"kind": "exp", "rate": 0.01}}],
