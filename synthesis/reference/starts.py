@@ -114,16 +114,22 @@ def polyline_tracking(A: np.ndarray, a: np.ndarray, B: np.ndarray, u_max: np.nda
     return policy
 
 
-def via_points(box: Any, hard: list[Any], peak: np.ndarray, per_dim: int = 11) -> np.ndarray:
+def via_points(box: Any, hard: list[Any], peak: np.ndarray, per_dim: int = 11,
+               max_points: int = 150) -> np.ndarray:
     """Candidate via points of detours round the hard sets: a grid of the coordinates in which
-    some hard set is narrower than the domain, the other coordinates at the peak's values."""
+    some hard set is narrower than the domain (``per_dim`` per axis, fewer when the grid would
+    exceed ``max_points``), the other coordinates at the peak's values."""
     axes = np.zeros(box.n, dtype=bool)
     for reg in hard:
         k = reg.shape.n
         bb = reg.bounding_box(box.leading(k))
         axes[:k] |= bb.widths < box.widths[:k] * (1 - 1e-9)
+    n_axes = int(axes.sum())
+    if n_axes == 0:
+        return peak[None].copy()
+    per_dim = max(3, min(per_dim, int(round(max_points ** (1.0 / n_axes)))))
     sub = np.linspace(box.lo_array[axes], box.hi_array[axes], per_dim)  # (per_dim, n_axes)
-    mesh = np.stack(np.meshgrid(*sub.T, indexing="ij"), axis=-1).reshape(-1, int(axes.sum()))
+    mesh = np.stack(np.meshgrid(*sub.T, indexing="ij"), axis=-1).reshape(-1, n_axes)
     V = np.repeat(peak[None], mesh.shape[0], axis=0)
     V[:, axes] = mesh
     return V
