@@ -5,7 +5,9 @@ For every initial state x0 the best trajectory under the same control bound (com
 hard safety constraints maximises ``J_ref(x0) = int_0^T sum_i w_i(t) b_i(x(t)) dt`` (T = None:
 infinity). No feedback can do better from x0, so ``J_achieved / J_reference`` is densnav's
 figure of merit. The closed form where it applies (:mod:`synthesis.reference.closed_form`),
-the direct transcription elsewhere (:mod:`synthesis.reference.transcription`). Probabilistic
+the direct transcription elsewhere (:mod:`synthesis.reference.transcription`; for dynamics
+other than ``x' = u`` with inputs held per control period in the evaluator's accounting,
+:mod:`synthesis.reference.held`). Probabilistic
 safety (gamma > 0) constrains the ensemble, not one trajectory: only hard obstacles enter.
 """
 
@@ -23,6 +25,7 @@ from synthesis.reference.closed_form import (
     infinite_end,
     radial_center,
 )
+from synthesis.reference.held import held_reference
 from synthesis.reference.model import (
     FieldsFn,
     Policy,
@@ -44,7 +47,8 @@ class ReferenceResult:
     Attributes
     ----------
     values : (R,) open-loop optimum per initial condition.
-    method : (R,) ``"closed_form"`` or ``"transcription"``.
+    method : (R,) ``"closed_form"``, ``"transcription"`` or ``"held"`` (dynamics other than
+        ``x' = u``, in the evaluator's accounting).
     feasible : (R,) whether the returned trajectory satisfies the hard constraints
         (checked at every grid node; always True for the closed form).
     horizon : the horizon used (``inf`` for the infinite horizon).
@@ -71,6 +75,9 @@ def reference_objective(
     maxiter: int = 200,
     margin: float = 0.01,
     start_policies: Sequence[Policy] = (),
+    control_dt: float = 0.1,
+    eval_horizon: float = 500.0,
+    n_window: int = 400,
     return_info: bool = False,
 ) -> np.ndarray | ReferenceResult:
     """Open-loop optimum of the problem's objective from each row of ``X0``.
@@ -83,11 +90,13 @@ def reference_objective(
     X0
         (R, n) initial states.
     horizon
-        Objective horizon T; ``None`` means infinite (weights must decay).
+        Objective horizon T; ``None`` means infinite (weights must decay; for dynamics other
+        than ``x' = u``: the evaluator's ``eval_horizon`` plus the frozen-state tail).
     fields_fn
         Vector fields ``X -> (N, m+1, n)`` of ``x' = f_0 + sum_j f_j u_j``; default: the single
-        integrator for the ``velocity`` robot. The transcription needs them linear
-        (``f_0`` affine, ``f_j`` constant).
+        integrator for the ``velocity`` robot. Linear fields (``f_0`` affine, ``f_j``
+        constant) are optimised; with nonlinear ones the reference is the best held start
+        (:func:`synthesis.reference.held.held_reference`).
     method
         ``"auto"`` (closed form where valid, transcription elsewhere), ``"closed_form"``
         (error where it is not valid) or ``"transcription"`` (always transcribe; used to test
@@ -101,6 +110,10 @@ def reference_objective(
         grid, inputs averaged per interval) seed the optimiser besides the built-in starts
         (peak steering, obstacle detours, saturated LQR tracking of the instantaneous peak).
         The reference is then at least the best of them up to the interval discretisation.
+    control_dt, eval_horizon, n_window
+        Dynamics other than ``x' = u`` (:mod:`synthesis.reference.held`): the closed loop's
+        control period (inputs held over it), its horizon (with ``horizon=None``) and the
+        periods whose inputs the optimiser moves (each start keeps its inputs after them).
     return_info
         Return a :class:`ReferenceResult` instead of the bare values.
 
@@ -112,8 +125,7 @@ def reference_objective(
     Raises
     ------
     DensnavError
-        Wrong shape of X0, unknown method, non-linear dynamics for the transcription, or
-        non-decaying weights with an infinite horizon.
+        Wrong shape of X0, unknown method, or non-decaying weights with an infinite horizon.
     """
     box = problem.box
     X0 = np.asarray(X0, dtype=float)
@@ -142,16 +154,29 @@ def reference_objective(
         if method == "closed_form":
             raise DensnavError(f"reference: {int(todo.sum())} initial conditions meet a hard "
                                "obstacle on the straight path; the closed form does not apply")
-        T_end = T if np.isfinite(T) else infinite_end([weight_of(tm) for tm in terms])
-        v, ok, _ = transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
-                              maxiter, margin, start_policies)
+        try:
+            linear: tuple | None = identify_linear(fields_fn, box)
+        except DensnavError:  # nonlinear drift or input fields: the held starts only
+            linear = None
+        if linear is not None and is_single_integrator(*linear):
+            T_end = T if np.isfinite(T) else infinite_end([weight_of(tm) for tm in terms])
+            v, ok, _ = transcribe(problem, X0[todo], T_end, fields_fn, n_fine, growth, n_gauss,
+                                  maxiter, margin, start_policies)
+        else:
+            meth[todo] = "held"
+            v, ok = held_reference(problem, X0[todo], fields_fn, linear, dt=control_dt,
+                                   horizon=T if np.isfinite(T) else eval_horizon,
+                                   tail=not np.isfinite(T), n_window=n_window, maxiter=maxiter,
+                                   margin=margin, start_policies=start_policies)
         values[todo] = v
         feas[todo] = ok
     if not return_info:
         return values
     return ReferenceResult(values=values, method=meth.astype(str), feasible=feas, horizon=T,
                            settings={"method": method, "n_fine": n_fine, "growth": growth,
-                                     "n_gauss": n_gauss, "maxiter": maxiter, "margin": margin})
+                                     "n_gauss": n_gauss, "maxiter": maxiter, "margin": margin,
+                                     "control_dt": control_dt, "eval_horizon": eval_horizon,
+                                     "n_window": n_window})
 
 
 def closed_form_center(problem: Any, fields_fn: FieldsFn, T: float = np.inf
@@ -161,7 +186,10 @@ def closed_form_center(problem: Any, fields_fn: FieldsFn, T: float = np.inf
     >= 0 on [0, min(T, 1e4)]), else None."""
     box = problem.box
     terms = objective_terms(problem)
-    if not is_single_integrator(*identify_linear(fields_fn, box)):
+    try:
+        if not is_single_integrator(*identify_linear(fields_fn, box)):
+            return None
+    except DensnavError:  # not linear
         return None
     centers = [radial_center(tm, box) for tm in terms]
     if any(c is None for c in centers):

@@ -104,3 +104,71 @@ def discretisation(A: np.ndarray, a: np.ndarray, B: np.ndarray
         return E[:n, :n], E[:n, n:n + m], E[:n, n + m]
 
     return disc
+
+
+def basis_value_grad(b: Callable[[np.ndarray], np.ndarray], X: np.ndarray,
+                     fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """``b(X)`` (N,) and its gradient (N, n): in closed form for a Gaussian basis
+    (``amplitude exp(-scale ||x - c||^2)``), else by central differences of step ``fd_step``."""
+    val = np.asarray(b(X), dtype=float)
+    if getattr(b, "kind", None) == "gaussian":
+        return val, -2.0 * float(b.scale) * (X - b.center) * val[:, None]
+    g = np.empty_like(X)
+    for j in range(X.shape[1]):
+        e = np.zeros(X.shape[1])
+        e[j] = fd_step
+        g[:, j] = (np.asarray(b(X + e), dtype=float) - np.asarray(b(X - e), dtype=float)) / (
+            2 * fd_step)
+    return val, g
+
+
+def weighted_bases(terms: list[Any], X: np.ndarray, C: np.ndarray, grad: bool = True,
+                   fd_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per-row ``sum_i sum_q C[i, q] b_i(X[:, q])`` and its gradient in X
+    (:func:`basis_value_grad`; None when ``grad`` is False); X (R, Q, n), C (I, Q)."""
+    R, Q, n = X.shape
+    flat = X.reshape(-1, n)
+    val = np.zeros(R * Q)
+    g = np.zeros((R * Q, n)) if grad else None
+    for term, c in zip(terms, C, strict=True):
+        w = np.tile(c, R)
+        if g is None:
+            val += w * np.asarray(basis_of(term)(flat), dtype=float)
+            continue
+        v, gb = basis_value_grad(basis_of(term), flat, fd_step)
+        val += w * v
+        g += w[:, None] * gb
+    J = val.reshape(R, Q).sum(axis=1)
+    return J, None if g is None else g.reshape(R, Q, n)
+
+
+def linearise(fields_fn: FieldsFn, x: np.ndarray, eps: float = 1e-6
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x' ~ A x + a + B u`` about the point x (n,) (central differences of the drift; the
+    input fields at x); exact for linear dynamics."""
+    n = x.shape[0]
+    P = np.vstack([x, x + eps * np.eye(n), x - eps * np.eye(n)])
+    F = np.asarray(fields_fn(P), dtype=float)
+    A = ((F[1:n + 1, 0, :] - F[n + 1:, 0, :]) / (2 * eps)).T
+    return A, F[0, 0, :] - A @ x, F[0, 1:, :].T
+
+
+def rk4_step(fields_fn: FieldsFn, dt: float, substeps: int = 4
+             ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``(X (R, n), U (R, m)) -> X(t + dt)`` under the held input by ``substeps`` RK4 steps of
+    ``x' = f_0(x) + sum_j f_j(x) u_j``."""
+    h = dt / substeps
+
+    def f(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        F = np.asarray(fields_fn(X), dtype=float)
+        return F[:, 0] + np.einsum("rj,rjn->rn", U, F[:, 1:])
+
+    def step(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        for _ in range(substeps):
+            k1 = f(X, U)
+            k2 = f(X + 0.5 * h * k1, U)
+            k3 = f(X + 0.5 * h * k2, U)
+            X = X + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + f(X + h * k3, U))
+        return X
+
+    return step
