@@ -27,6 +27,7 @@ from densnav_data.limits import MAX_ROLLOUTS, check_count, check_memory
 from densnav_data.provenance import provenance
 from sim.batched import simulate_closed_loop
 from sim.robots import load_robot
+from synthesis.actuation import analytic_operators
 from synthesis.problem import NavigationProblem
 from synthesis.reference import needs_transcription, reference_objective
 
@@ -186,15 +187,23 @@ def reference_count(problem: NavigationProblem, requested: int, transcribed: int
         requested)
 
 
-def _reference_values(problem: NavigationProblem, X0: np.ndarray, n_ref: int
+def _reference_values(problem: NavigationProblem, X0: np.ndarray, n_ref: int, policy: Any,
+                      control_dt: float, horizon: float
                       ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Reference values on the first ``n_ref`` initial states, and their indices; (None,
-    None) when there are none or the reference fails."""
+    None) when there are none or the reference fails. Robots other than the single integrator
+    get their analytic model's fields and the closed loop's accounting (inputs held for
+    ``control_dt``, ``horizon`` plus the tail); the evaluated ``policy`` is one of the
+    reference's starts, as in ``densnav bench``."""
     n_ref = min(int(n_ref), X0.shape[0])
     if n_ref <= 0:
         return None, None
+    kwargs: dict[str, Any] = {"horizon": None, "start_policies": [policy],
+                              "control_dt": float(control_dt), "eval_horizon": float(horizon)}
+    if not problem.robot_kind.single_integrator:
+        kwargs["fields_fn"] = analytic_operators(problem).fields
     try:
-        vals = np.asarray(reference_objective(problem, X0[:n_ref], horizon=None), dtype=float)
+        vals = np.asarray(reference_objective(problem, X0[:n_ref], **kwargs), dtype=float)
     except DensnavError:
         return None, None
     if not np.all(np.isfinite(vals)):
@@ -350,7 +359,8 @@ def evaluate(
         sim.X = sim.X[:-1]
         sim.U = sim.U[:-1]
     ref, ref_idx = _reference_values(
-        problem, X0, reference_count(problem, reference_rollouts, reference_transcribed))
+        problem, X0, reference_count(problem, reference_rollouts, reference_transcribed),
+        policy, control_dt, horizon)
     metrics, series = compute_metrics(
         problem, sim, objective_predicted=objective_predicted,
         convergence_radius=convergence_radius, reference=ref, reference_index=ref_idx, seed=seed,

@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.benchmark import SUITE_DIR
 from densnav.evaluation import check_controller_matches, evaluate, reference_count
 from densnav.metrics import METRIC_KEYS, read_metrics, write_metrics
 from densnav.paths import default_problem_path
 from densnav_data.errors import DensnavError
+from synthesis.baselines import make_baseline
 from synthesis.problem import NavigationProblem
 
 REQUIRED = ("objective_mc", "objective_mc_stderr", "objective_predicted", "converged_fraction",
@@ -92,6 +94,21 @@ def test_saturated_p_control_against_reference_bound():
     assert m["converged_fraction"] == 0.0  # parks at c, far from the origin
     for key in REQUIRED:
         assert key in m and key in METRIC_KEYS
+
+
+def test_force_robot_gets_a_reference_above_the_evaluated_policy():
+    """A force robot's reference runs in the closed loop's accounting (held inputs, the
+    analytic double integrator) and starts from the evaluated policy itself, so J_ref is at
+    least that policy's value state by state up to the model-vs-MuJoCo difference (measured
+    below 4e-5 relative for these controllers; 1e-3 allowed)."""
+    p = NavigationProblem.from_toml(SUITE_DIR / "force-example2.toml")
+    pd = make_baseline("proportional", p)
+    res = evaluate(p, pd, n_rollouts=8, horizon=500.0, control_dt=0.1, progress=False,
+                   reference_rollouts=3)
+    m = res.metrics
+    assert m["reference_rollouts"] == 3
+    assert np.isfinite(m["optimality_ratio"])
+    assert 0.98 < m["optimality_ratio"] <= 1.0 + 1e-3  # PD is near-optimal here (docs)
 
 
 def test_metrics_json_roundtrip_and_table(tmp_path):
