@@ -127,6 +127,9 @@ def flow_operators(field: FlowField) -> VectorFieldOperators:
     return VectorFieldOperators(fields, 2, 2, name=f"analytic:flow-{field.spec}")
 
 
+#: ``analytic:double-integrator:damping=D,mass=M``: the damped double integrator
+DOUBLE_INTEGRATOR_PREFIX = "analytic:double-integrator:"
+
 ANALYTIC_MODELS: dict[str, Callable[[], VectorFieldOperators]] = {
     "analytic:single-integrator": single_integrator,
     "analytic:double-integrator": double_integrator,
@@ -150,9 +153,32 @@ def analytic_model(name: str) -> VectorFieldOperators:
     """
     if name in ANALYTIC_MODELS:
         return ANALYTIC_MODELS[name]()
+    if name.startswith(DOUBLE_INTEGRATOR_PREFIX):
+        ops = double_integrator(**_parameters(name, name[len(DOUBLE_INTEGRATOR_PREFIX):],
+                                              {"damping", "mass"}))
+        ops.name = name
+        return ops
     if name.startswith(FLOW_PREFIX):
         return flow_operators(parse_flow(name[len(FLOW_PREFIX):]))
     raise DensnavError(
-        f"unknown analytic model {name!r}; known: {sorted(ANALYTIC_MODELS)} or "
-        f"{FLOW_PREFIX}SPEC"
+        f"unknown analytic model {name!r}; known: {sorted(ANALYTIC_MODELS)}, "
+        f"{DOUBLE_INTEGRATOR_PREFIX}damping=D,mass=M or {FLOW_PREFIX}SPEC"
     )
+
+
+def _parameters(name: str, spec: str, keys: set[str]) -> dict[str, float]:
+    """``key=value,...`` of an analytic model's name as floats (only ``keys``; mass > 0)."""
+    out: dict[str, float] = {}
+    for item in filter(None, spec.split(",")):
+        key, eq, value = item.partition("=")
+        try:
+            if not eq or key not in keys:
+                raise ValueError
+            out[key] = float(value)
+            if not np.isfinite(out[key]) or (key == "mass" and out[key] <= 0):
+                raise ValueError
+        except ValueError:
+            raise DensnavError(f"analytic model {name!r}: {item!r} is not one of "
+                               f"{', '.join(sorted(k + '=NUMBER' for k in keys))} "
+                               "(finite; mass > 0)") from None
+    return out

@@ -136,9 +136,15 @@ def analytic_operators(problem: Any) -> VectorFieldOperators:
     if kind.order == 1:
         return single_integrator(problem.box.n)
     robot = load_robot(problem.robot)
-    return double_integrator(kind.n_positions(problem.box.n),
-                             damping=float(robot.model.dof_damping[0]),
-                             mass=float(robot.model.body_mass[1]))
+    damping, mass = float(robot.model.dof_damping[0]), float(robot.model.body_mass[1])
+    ops = double_integrator(kind.n_positions(problem.box.n), damping=damping, mass=mass)
+    ops.name = damped_name(damping, mass)
+    return ops
+
+
+def damped_name(damping: float, mass: float) -> str:
+    """The ``--model`` spelling of the damped double integrator (``analytic_model`` reads it)."""
+    return f"analytic:double-integrator:damping={damping:g},mass={mass:g}"
 
 
 def kind_of_description(robot: dict | None) -> RobotKind | None:
@@ -182,5 +188,5 @@ def analytic_for_robot(robot: dict | None) -> VectorFieldOperators | None:
         return None
     inertia = float(robot["mass"]) + float(armature[0])
     ops = double_integrator(damping.size, damping=float(damping[0]), mass=inertia)
-    ops.name = f"analytic:double-integrator(damping={damping[0]:g},mass={inertia:g})"
+    ops.name = damped_name(float(damping[0]), inertia)
     return ops

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from densnav.benchmark import SUITE_DIR
 from densnav.cli import main
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
@@ -126,3 +127,28 @@ def test_bootstrap_interval_beside_the_prediction(tmp_path, capsys):
     assert load_policy(out).info["objective_interval"] == iv
     assert main(args + ["--overwrite", "--json", "--no-interval"]) == 0
     assert json.loads(capsys.readouterr().out)["objective_interval"] is None
+
+
+def test_analytic_robot_model_and_the_warning_for_other_dynamics(tmp_path, capsys):
+    """``--model analytic:robot`` is the problem's robot's own model (the damped double
+    integrator of the force robot); the undamped ``analytic:double-integrator`` is used as
+    asked but warned about, with the size of the difference; a bad parameter is named."""
+    problem = str(SUITE_DIR / "force-example2.toml")
+    common = ["synthesize", "--problem", problem, "--cells", "6", "6", "5", "5", "--json"]
+    assert main(common + ["--model", "analytic:robot", "--out", str(tmp_path / "a.npz")]) == 0
+    robot = capsys.readouterr()
+    assert "warning" not in robot.err
+    spelled = "analytic:double-integrator:damping=1,mass=1"
+    assert main(common + ["--model", spelled, "--out", str(tmp_path / "b.npz")]) == 0
+    same = capsys.readouterr()
+    assert "warning" not in same.err
+    assert json.loads(same.out)["objective_predicted"] == json.loads(robot.out)[
+        "objective_predicted"]
+    assert main(common + ["--model", "analytic:double-integrator",
+                          "--out", str(tmp_path / "c.npz")]) == 0
+    other = capsys.readouterr()
+    # f_0's velocity rows are -v on the robot and 0 here: an O(1) relative difference
+    assert "is not the dynamics of the problem's robot" in other.err and "damping=1" in other.err
+    assert main(common + ["--model", "analytic:double-integrator:damping=-", "--out",
+                          str(tmp_path / "d.npz")]) == 2
+    assert "'damping=-' is not one of damping=NUMBER, mass=NUMBER" in capsys.readouterr().err

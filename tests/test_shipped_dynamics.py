@@ -19,7 +19,7 @@ from estimation.diagnostics import coverage, field_error, generator_error
 from estimation.dictionaries import make_dictionary
 from estimation.edmd import GeneratorEDMD
 from estimation.model import OperatorModel
-from estimation.operators import VectorFieldOperators
+from estimation.operators import VectorFieldOperators, analytic_model
 from sim.robots import load_robot
 from synthesis.actuation import analytic_for_robot
 
@@ -68,7 +68,8 @@ def test_force_fit_is_the_damped_double_integrator():
     the fields are linear, so the fit is exact up to rounding: ||dL|| <= 100 eps cond(G)."""
     ds = TrajectoryDataset.open(FORCE)
     ref = analytic_for_robot(ds.attrs["robot"])
-    assert ref.name == "analytic:double-integrator(damping=1,mass=1)"
+    assert ref.name == "analytic:double-integrator:damping=1,mass=1"
+    assert analytic_model(ref.name).name == ref.name  # the report's name is a --model
     d = make_dictionary("legendre:3", ds.box)
     est = GeneratorEDMD(d).fit_dataset(ds)
     rounding = 100 * np.finfo(float).eps * est.condition_number_

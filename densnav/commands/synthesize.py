@@ -15,11 +15,14 @@ import resource
 import sys
 from typing import Any
 
+import numpy as np
+
 from densnav.commands.options import add_dictionary_option
 from densnav_data.atomic import check_output_file
 from densnav_data.errors import DensnavError
 from estimation.model import OperatorModel, load_operators
 from synthesis import NavigationProblem, synthesize
+from synthesis.actuation import analytic_operators
 from synthesis.chain.solve import SOLVERS as CHAIN_SOLVERS
 from synthesis.methods import SYNTHESIS_METHODS, method_of
 from synthesis.stabilization import check_stabilization_table
@@ -48,6 +51,10 @@ examples:
 """
 
 
+#: ``--model`` naming the analytic model of the problem's own robot
+ROBOT_MODEL = "analytic:robot"
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``synthesize`` parser."""
     p = subparsers.add_parser(
@@ -56,9 +63,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--problem", required=True, help="problem TOML file")
     p.add_argument("--model", required=True,
-                   help="operator-model file, analytic:single-integrator, "
-                        "analytic:double-integrator, analytic:flow-vortex, analytic:flow-river "
-                        "or analytic:flow-SPEC (a current, e.g. flow-vortex:strength=1.5)")
+                   help="operator-model file, analytic:robot (the analytic model of the "
+                        "problem's robot: its damping, mass or current), "
+                        "analytic:single-integrator, analytic:double-integrator (q'' = u; "
+                        "analytic:double-integrator:damping=D,mass=M), analytic:flow-vortex, "
+                        "analytic:flow-river or analytic:flow-SPEC (a current, e.g. "
+                        "flow-vortex:strength=1.5)")
     p.add_argument("--out", required=True, help="controller artifact to write (.npz)")
     p.add_argument("--method", default=None, choices=sorted(SYNTHESIS_METHODS),
                    help="synthesis method (default: the problem's [synthesis] method, else "
@@ -152,6 +162,34 @@ def replicates_of(model: str, mode: str) -> list[Any] | None:
     return fitted.replicate_operators() if fitted.bootstrap is not None else None
 
 
+def operators_for(model: str, mode: str, problem: Any) -> Any:
+    """The operators of ``--model``: ``analytic:robot`` is the problem's robot's analytic
+    model; another analytic model that is not that robot's dynamics is used as asked, with a
+    warning on stderr (its controller is then for other dynamics than the robot's)."""
+    if model == ROBOT_MODEL:
+        return analytic_operators(problem)
+    operators = load_operators(model, mode)
+    if model.startswith("analytic:") and int(operators.n_dims) == problem.box.n:
+        gap = fields_gap(operators, analytic_operators(problem), problem)
+        if gap > 1e-9:
+            robot = analytic_operators(problem).name
+            print(f"warning: {model} is not the dynamics of the problem's robot ({robot}): "
+                  f"the fields differ by {gap:.3g} (RMS relative over the box); "
+                  f"--model {ROBOT_MODEL} uses the robot's", file=sys.stderr)
+    return operators
+
+
+def fields_gap(a: Any, b: Any, problem: Any, n: int = 256) -> float:
+    """RMS of ``a.fields - b.fields`` over ``n`` seeded points of the problem's box, relative
+    to the RMS of ``b.fields`` (inf when the shapes differ)."""
+    X = np.random.default_rng(0).uniform(problem.box.lo, problem.box.hi,
+                                         (n, problem.box.n))
+    Fa, Fb = a.fields(X), b.fields(X)
+    if Fa.shape != Fb.shape:
+        return float("inf")
+    return float(np.sqrt(np.mean((Fa - Fb) ** 2) / max(np.mean(Fb ** 2), 1e-300)))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``densnav synthesize``."""
     out = check_output_file(args.out, args.overwrite)
@@ -164,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         )
     method = method_of(problem, args.method)
     options = method_options(args, method)
-    operators = load_operators(args.model, args.mode)
+    operators = operators_for(args.model, args.mode, problem)
     if method == "chain" and not args.no_interval:
         replicates = replicates_of(args.model, args.mode)
         if replicates:
