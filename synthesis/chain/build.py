@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from densnav_data.errors import DensnavError
+from synthesis.chain.braking import brakes_for, braking_cells, hard_regions
 from synthesis.chain.chain import ControlledChain, OccupationConstraint
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.rates import upwind_rates
@@ -27,6 +28,8 @@ CELL_NODES_HIGH_DIM = 2
 #: midpoints per axis on a boundary cell for the volume fraction inside a probabilistic set
 FRACTION_POINTS = {1: 64, 2: 16, 3: 8}
 FRACTION_POINTS_HIGH_DIM = 4
+#: period of the braking law when the controller is continuous (hold = 0)
+BRAKE_PERIOD = 0.01
 
 
 def one_discount(problem: Any) -> bool:
@@ -74,6 +77,26 @@ def discount_and_reward(problem: Any) -> tuple[float, Any]:
 
 def cell_nodes(n: int) -> int:
     return CELL_NODES.get(n, CELL_NODES_HIGH_DIM)
+
+
+def initial_masses(initial: Any, grid: CellGrid, nodes: int) -> np.ndarray:
+    """(N,) ``d_i = int_{cell i} delta_0``: exact for a uniform density on a box (the cell's
+    overlap with the box times the density; a Gauss rule weighs a discontinuous pdf by which
+    nodes fall inside: on force-pillar's velocity cells, 2 nodes inside a support of 0.1 in a
+    cell of 0.143, it doubled the mass), the Gauss rule of ``nodes`` per axis otherwise."""
+    region = getattr(initial, "region", None)
+    if initial.kind != "uniform" or region is None:
+        return grid.cell_average(initial.pdf, nodes) * grid.cell_volume
+    lo = np.maximum(region.lo_array, grid.lo)
+    hi = np.minimum(region.hi_array, grid.hi)
+    if np.any(hi <= lo):
+        return np.zeros(grid.n_cells)
+    out = np.ones(())
+    for d in range(grid.n_dims):
+        edges = grid.lo[d] + grid.h[d] * np.arange(grid.shape[d] + 1)
+        overlap = np.clip(np.minimum(edges[1:], hi[d]) - np.maximum(edges[:-1], lo[d]), 0.0, None)
+        out = np.multiply.outer(out, overlap)
+    return out.ravel() * (float(initial.mass) / float(region.volume))
 
 
 def cell_boxes(grid: CellGrid, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,10 +214,10 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
     rates = upwind_rates(fields, grid, u_max, n_inputs=n_inputs, face_nodes=face_nodes)
     nodes = cell_nodes(grid.n_dims)
     b = grid.cell_average(reward, nodes)
-    d = grid.cell_average(problem.initial.pdf, nodes) * grid.cell_volume
+    d = initial_masses(problem.initial, grid, nodes)
     blocked = np.zeros(grid.n_cells, dtype=bool)
     constraints = []
-    hard = [r for r in problem.unsafe if float(r.gamma) == 0.0]
+    hard = hard_regions(problem.unsafe)
     A = int(np.prod([inp.n_atoms for inp in rates.inputs]))
     margin = hold * speed_bounds(fields, grid, u_max) if hold > 0 else None
     blocked_by = []
@@ -218,7 +241,15 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
         cells = np.flatnonzero(zone)
         mask = np.ones((grid.n_cells, A), dtype=bool)
         mask[cells] = hold_action_mask(hard, fields, grid, rates, hold, cells)
-    chain = ControlledChain(rates, lam, b, d, blocked, constraints, notes, mask, zone, blocked_by)
+    brakes = (brakes_for(rates.principal, grid, problem.equilibrium, u_max,
+                         hold if hold > 0 else BRAKE_PERIOD) if hard else None)
+    braking = None if brakes is None else braking_cells(hard, fields, grid, brakes, blocked)
+    chain = ControlledChain(rates, lam, b, d, blocked, constraints, notes, mask, zone, blocked_by,
+                            braking, brakes)
+    if braking is not None:
+        chain.notes.append(f"{int(braking.sum())} cells cannot brake before a hard set; "
+                           f"{int(np.count_nonzero(chain.braked_rate))} viable cells reflect "
+                           "drift at their edge")
     if chain.reflected_faces:
         chain.notes.append(f"{chain.reflected_faces} drift rates through the box faces reflected "
                            "(no input moves those axes)")

@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from densnav_data.errors import DensnavError
+from synthesis.chain.braking import Brakes
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.linalg import ChainSolver
 from synthesis.chain.rates import RATE_TOL, UpwindRates
@@ -94,6 +95,8 @@ class ControlledChain:
     action_mask: np.ndarray | None = None
     hold_zone: np.ndarray | None = None  # cells whose actions the hold restricts
     blocked_by: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (set, its cells)
+    braking: np.ndarray | None = None  # (N,) cells the brakes cannot keep off a hard set
+    brakes: Brakes | None = None  # the braking law that decided ``braking``
 
     def __post_init__(self) -> None:
         if not self.discount > 0:
@@ -101,7 +104,10 @@ class ControlledChain:
         self.neighbours = self.grid.neighbours()
         self.action_shape = tuple(inp.n_atoms for inp in self.rates.inputs)
         self.live, self.allowed, self.fixed, self.reflected_faces = _admissible(
-            self.rates, self.neighbours, np.asarray(self.blocked, dtype=bool), self.action_mask)
+            self.rates, self.neighbours, np.asarray(self.blocked, dtype=bool), self.action_mask,
+            self.braking)
+        self.braked_rate = _braked_rates(self.fixed, self.neighbours, self.live,
+                                         RATE_TOL * max(self.rates.max_rate(), 1e-300))
         self.live_cells = np.flatnonzero(self.live)
         self.position = np.full(self.grid.n_cells, -1, dtype=np.int64)
         self.position[self.live_cells] = np.arange(self.live_cells.size)
@@ -110,7 +116,9 @@ class ControlledChain:
             cell = int(np.flatnonzero(~self.live & (self.initial > 0))[0])
             where = np.round(self.grid.centres(np.array([cell]))[0], 4).tolist()
             names = [name for name, cells in self.blocked_by if cells[cell]]
+            braked = self.braking is not None and bool(self.braking[cell])
             why = (f"touch the hard set {names[0]!r}" if names else
+                   "cannot brake before a hard set" if braked else
                    "cannot avoid a hard set or the box's faces")
             raise DensnavError(
                 f"chain: delta_0 puts mass {stranded:.3g} of {float(self.initial.sum()):.3g} on "
@@ -249,20 +257,34 @@ def joint(per_input: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _braked_rates(fixed: np.ndarray, neighbours: np.ndarray, live: np.ndarray, tol: float
+                  ) -> np.ndarray:
+    """(N,) the drift rate of each viable cell into non-viable cells: what the operator drops
+    (reflects) at the edge of the braking-admissible set (zero without brakes)."""
+    into = (neighbours >= 0) & ~live[np.maximum(neighbours, 0)] & (fixed > tol)
+    return np.where(live, np.where(into, fixed, 0.0).sum(axis=1), 0.0)
+
+
 def _admissible(rates: UpwindRates, neighbours: np.ndarray, blocked: np.ndarray,
-                action_mask: np.ndarray | None
+                action_mask: np.ndarray | None, braking: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Viable cells, admissible actions (N, A) and the fixed rates with reflecting box faces
-    (see the module docstring); also the number of reflected face rates."""
+    (see the module docstring); also the number of reflected face rates.
+
+    With ``braking`` (N,) (cells the brakes cannot keep off a hard set,
+    :mod:`synthesis.chain.braking`) those cells are not viable, and drift into a non-viable
+    cell is reflected instead of making the cell non-viable: the braking test has shown that
+    the continuum robot can stop before the set from anywhere in the cell."""
     scale = max(rates.max_rate(), 1e-300)
     tol = RATE_TOL * scale
     outside = neighbours < 0
     fixed = np.where(outside, 0.0, rates.fixed)
     reflected = int(np.count_nonzero(outside & (rates.fixed > tol)))
-    live = ~blocked
+    live = ~blocked if braking is None else ~blocked & ~np.asarray(braking, dtype=bool)
     while True:
         bad_target = outside | ~live[np.maximum(neighbours, 0)]
-        ok = live & ~np.any((fixed > tol) & bad_target & ~outside, axis=1)
+        ok = live if braking is not None else live & ~np.any(
+            (fixed > tol) & bad_target & ~outside, axis=1)
         per_input = []
         for j, inp in enumerate(rates.inputs):
             bad = bad_target[:, inp.slots].copy()  # (N, S)

@@ -12,7 +12,9 @@ cells), the value function V and the occupancy rho. In the continuum the control
 
 and saturated at u_max. A sampled controller (``hold`` > 0, the control period it was
 synthesised for) holds, near hard sets and parking cells, the control whose end point after
-one period is best for V (:mod:`synthesis.chain.lookahead`). The artifact kind is
+one period is best for V (:mod:`synthesis.chain.lookahead`); for a robot with inertia near a
+hard set, a held control that would leave the braking-admissible cells is replaced by the
+brakes (:class:`synthesis.chain.braking.BrakingFilter`). The artifact kind is
 ``"chain_controller"``.
 """
 
@@ -27,6 +29,7 @@ import numpy as np
 from densnav_data.artifact import Artifact, write_artifact
 from densnav_data.errors import DensnavError
 from synthesis.actuation import saturate
+from synthesis.chain.braking import BrakingFilter
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.lookahead import Lookahead
 from synthesis.feedback import FeedbackRecord
@@ -59,7 +62,8 @@ class ChainController(FeedbackRecord):
     def __init__(self, grid: CellGrid, controls: np.ndarray, u_max: np.ndarray, *,
                  value: np.ndarray | None = None, occupancy: np.ndarray | None = None,
                  interpolation: str = "multilinear", exact: np.ndarray | None = None,
-                 lookahead: Lookahead | None = None, problem: dict[str, Any] | None = None,
+                 lookahead: Lookahead | None = None, brakes: BrakingFilter | None = None,
+                 problem: dict[str, Any] | None = None,
                  objective_predicted: float | None = None,
                  provenance: dict[str, Any] | None = None,
                  info: dict[str, Any] | None = None) -> None:
@@ -84,6 +88,7 @@ class ChainController(FeedbackRecord):
         self.exact = (np.zeros(N, dtype=bool) if exact is None
                       else np.asarray(exact, dtype=bool).reshape(N))
         self.lookahead = lookahead
+        self.brakes = brakes
 
     @property
     def n_dims(self) -> int:
@@ -104,6 +109,8 @@ class ChainController(FeedbackRecord):
                 U[rows] = self.lookahead.controls(X[rows], saturate(U[rows], self.u_max_vector),
                                                   self.u_max_vector)
         U = saturate(U, self.u_max_vector)
+        if self.brakes is not None:
+            U = self.brakes.filter(X, U)
         return U[0] if single else U
 
     def with_interpolation(self, interpolation: str) -> ChainController:
@@ -111,7 +118,7 @@ class ChainController(FeedbackRecord):
         return ChainController(self.grid, self.controls, self.u_max_vector, value=self.value,
                                occupancy=self.occupancy, interpolation=interpolation,
                                exact=self.exact, lookahead=self.lookahead,
-                               problem=self.problem,
+                               brakes=self.brakes, problem=self.problem,
                                objective_predicted=self.objective_predicted,
                                provenance=self.provenance, info=self.info)
 
@@ -127,6 +134,8 @@ class ChainController(FeedbackRecord):
                   "exact": self.exact.astype(np.uint8)}
         if self.lookahead is not None:
             arrays |= self.lookahead.to_arrays()
+        if self.brakes is not None:
+            arrays |= self.brakes.to_arrays()
         return write_artifact(path, KIND, header, arrays, overwrite=overwrite)
 
 
@@ -140,6 +149,7 @@ class ChainController(FeedbackRecord):
                        value=art.array("value"), occupancy=art.array("occupancy"),
                        interpolation=str(h["interpolation"]), exact=art.array("exact"),
                        lookahead=Lookahead.from_arrays(grid, art.arrays, h.get("hold") or 0.0),
+                       brakes=BrakingFilter.from_arrays(grid, art.arrays, h.get("problem")),
                        problem=h.get("problem"),
                        objective_predicted=h.get("objective_predicted"),
                        provenance=h.get("provenance"), info=h.get("info"))

@@ -19,6 +19,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
+from synthesis.chain.braking import braking_filter, hard_regions
 from synthesis.chain.build import build_chain, speed_bounds
 from synthesis.chain.chain import ControlledChain, Policy
 from synthesis.chain.controller import ChainController
@@ -144,6 +145,18 @@ def refinement_change(solution: ChainSolution) -> float | None:
     return abs(fine.value - coarse.value)
 
 
+def reflected_flux(solution: ChainSolution) -> float | None:
+    """``sum_i rho_i r_i / sum_i d_i``, r_i the drift rate cell i's mass would jump at into
+    cells the brakes cannot save (reflected by the chain), or None without brakes: the
+    discounted number of such jumps per unit of initial mass, the size of the bias reflection
+    may put into the prediction."""
+    chain = solution.chain
+    if chain.braking is None:
+        return None
+    rho = np.nan_to_num(solution.evaluation.rho)
+    return float(rho @ chain.braked_rate / max(float(chain.initial.sum()), 1e-300))
+
+
 def escape_policy(chain: ControlledChain, policy: Policy, V: np.ndarray) -> Policy:
     """``policy`` on viable cells; on blocked cells the greedy step out of the blocked region."""
     out = greedy(chain, V)
@@ -218,6 +231,12 @@ def synthesize_chain(
     notes = list(solution.chain.notes)
     checks: list[dict[str, Any]] = []
     controller = _controller(problem, operators, fields, solution, hold, interpolation)
+    flux = reflected_flux(solution)
+    if flux is not None:
+        controller.info["braking_reflected_flux"] = flux
+        notes.append(f"the optimal occupancy reflects drift at the braking edge at a discounted "
+                     f"flux of {flux:.3g} per unit of initial mass (jumps the chain forbids and "
+                     "the continuum robot avoids by braking)")
     if solution.chain.constraints and hold > 0:
         solution, controller, checks = _meet_held_bounds(problem, operators, fields, solution,
                                                          controller, hold, interpolation,
@@ -262,12 +281,16 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
             "occupation_bounds": [c.gamma for c in chain.constraints],
             "operators": getattr(operators, "name", type(operators).__name__)}
     lookahead = _lookahead(chain, policy, solution.evaluation.V, fields, hold)
+    brakes = (braking_filter(grid, chain.brakes, chain.live, chain.blocked, fields,
+                             filled_values(chain, solution.evaluation.V),
+                             hard_regions(problem.unsafe)) if hold > 0 else None)
     return ChainController(
         grid, chain.controls(policy), chain.rates.u_max, value=solution.evaluation.V,
         occupancy=solution.evaluation.rho,
         interpolation=(interpolation or (problem.synthesis or {}).get("interpolation")
                        or DEFAULT_INTERPOLATION), exact=chain.hold_zone,
-        lookahead=lookahead, problem=problem.to_dict(), objective_predicted=value,
+        lookahead=lookahead, brakes=brakes, problem=problem.to_dict(),
+        objective_predicted=value,
         provenance=provenance(method="chain", cells=list(grid.shape), solver=solution.method,
                               hold=hold, operators=info["operators"]),
         info=info)

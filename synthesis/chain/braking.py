@@ -1,0 +1,345 @@
+"""Deterministic viability of hard sets for a robot with inertia: the braking test.
+
+On axes no input moves (a force robot's positions, ``q' = v``) the chain moves mass at the
+rate of the drift whatever the control, so from a cell whose velocity points at a hard set
+some probability reaches the set before the velocity changes: "zero probability of entry" in
+the diffusive chain makes every such cell non-viable at any distance. The continuum robot can
+brake. This module makes hard-set viability deterministic instead:
+
+* the **brakes** drive each input's principal axis (the axis it moves most: a velocity) to the
+  problem's equilibrium value as fast as the control box allows, by the sampled deadbeat law
+  ``u = sat(G^+ (-(x_a - rest) / dt - f_0a))`` held for each control period ``dt`` (``G`` the
+  input fields along the braked axes; for ``q'' = u - q'`` this is ``u = -u_max sign(v)`` until
+  one period can stop the robot);
+* a cell is **admissible** if the braking trajectories from its 2^n corners, integrated on the
+  model (RK4, :data:`SUBSTEPS` per period) until they rest, sweep boxes (the bounding box of
+  the corners at consecutive sub-steps) that miss every hard set. For fields monotone in the
+  state (the force robot's are linear) the corner trajectories bound the whole cell's;
+* :class:`BrakingFilter`, the closed-loop end: a held control is kept only if its sub-step
+  path avoids the cells touching a hard set and it ends in an admissible cell; otherwise the
+  robot brakes. Braking from a point keeps it on its own braking trajectory (the law is a
+  state feedback at the samples), so a robot that starts in an admissible cell never enters a
+  hard set, between samples included, as far as the model is the robot.
+
+The chain then runs on the admissible cells: drift rates into non-admissible cells are dropped
+(reflected, as at the box faces; see :mod:`synthesis.chain.chain`) and their occupancy-weighted
+flux is reported. Systems whose every axis some input moves (``x' = u``) have no braking axes
+and are left exactly as they were.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from synthesis.actuation import saturate
+from synthesis.chain.grid import CellGrid
+from synthesis.problem import NavigationProblem
+
+#: RK4 steps per control period
+SUBSTEPS = 4
+#: a braking trajectory still moving after this many periods counts as unsafe
+MAX_PERIODS = 100
+#: at rest: every braked axis within this fraction of its cell width of the rest value
+REST_TOL = 1e-3
+#: candidate control values per input of the filter's fallback search
+LEVELS = 9
+#: points per chunk of the corner simulation
+CHUNK = 1 << 17
+
+FieldsFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class Brakes:
+    """The braking law (see the module docstring).
+
+    Attributes
+    ----------
+    axes
+        (k,) the braked axes (the inputs' principal axes).
+    rest
+        (k,) their values at rest.
+    u_max
+        (m,) control bound.
+    period
+        Control period the law is held for (s).
+    tol
+        (k,) distance from rest counted as stopped.
+    """
+
+    axes: np.ndarray
+    rest: np.ndarray
+    u_max: np.ndarray
+    period: float
+    tol: np.ndarray
+
+    def control(self, X: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """(R, m) braking controls at the rows of X (R, n) with fields F (R, m + 1, n) there."""
+        G = F[:, 1:, :][:, :, self.axes]  # (R, m, k)
+        want = -(X[:, self.axes] - self.rest) / self.period - F[:, 0, self.axes]  # (R, k)
+        # least squares for u G = want: (G G^T) u = G want (regularised at 1e-12 of its scale)
+        GG = G @ G.transpose(0, 2, 1)
+        eps = 1e-12 * np.trace(GG, axis1=1, axis2=2)[:, None, None] + 1e-300
+        u = np.linalg.solve(GG + eps * np.eye(GG.shape[1]),
+                            np.einsum("rmk,rk->rm", G, want)[..., None])[..., 0]
+        return saturate(u, self.u_max)
+
+    def at_rest(self, X: np.ndarray) -> np.ndarray:
+        return np.all(np.abs(X[:, self.axes] - self.rest) <= self.tol, axis=1)
+
+
+def brakes_for(principal: list[int | None], grid: CellGrid, equilibrium: np.ndarray,
+               u_max: np.ndarray, period: float) -> Brakes | None:
+    """The brakes of a system whose inputs are principal for ``principal`` (per axis, the
+    input moving it, None where no input does), or None when every axis has an input (no
+    inertia: the chain's viability is already deterministic)."""
+    if None not in principal:
+        return None
+    axes = np.array([d for d, j in enumerate(principal) if j is not None], dtype=np.int64)
+    if axes.size == 0:
+        return None
+    eq = np.asarray(equilibrium, dtype=float)
+    return Brakes(axes, eq[axes], np.asarray(u_max, dtype=float), float(period),
+                  REST_TOL * grid.h[axes])
+
+
+def _rk4(fields: FieldsFn, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
+    def rate(Y: np.ndarray) -> np.ndarray:
+        F = np.asarray(fields(Y), dtype=float)
+        return F[:, 0, :] + np.einsum("rm,rmn->rn", U, F[:, 1:, :])
+
+    k1 = rate(X)
+    k2 = rate(X + 0.5 * dt * k1)
+    k3 = rate(X + 0.5 * dt * k2)
+    k4 = rate(X + dt * k3)
+    return X + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def held_path(fields: FieldsFn, X: np.ndarray, U: np.ndarray, period: float) -> list[np.ndarray]:
+    """The :data:`SUBSTEPS` + 1 points (R, n) of one period holding U (R, m) from X (RK4)."""
+    out = [X]
+    for _ in range(SUBSTEPS):
+        out.append(_rk4(fields, out[-1], U, period / SUBSTEPS))
+    return out
+
+
+def braking_hits(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray,
+                 groups: int = 1) -> np.ndarray:
+    """(R / groups,) whether braking from the rows of X (R, n) sweeps into a hard set.
+
+    Row ``g * groups + c`` is point c of group g (the corners of one cell); a group's sweep is
+    the bounding box of its points at consecutive sub-steps. A group still moving after
+    :data:`MAX_PERIODS` periods hits."""
+    n = X.shape[1]
+    G = X.shape[0] // groups
+    hit = np.zeros(G, dtype=bool)
+    moving = np.ones(G, dtype=bool)
+    P = X.copy()
+    for _ in range(MAX_PERIODS):
+        rows = np.flatnonzero(np.repeat(moving, groups))
+        if rows.size == 0:
+            break
+        Xr = P[rows]
+        U = brakes.control(Xr, np.asarray(fields(Xr), dtype=float))
+        path = held_path(fields, Xr, U, brakes.period)
+        live = np.flatnonzero(moving)
+        for a, b in zip(path[:-1], path[1:], strict=True):
+            lo = np.minimum(a, b).reshape(-1, groups, n).min(axis=1)
+            hi = np.maximum(a, b).reshape(-1, groups, n).max(axis=1)
+            for region in regions:
+                hit[live] |= np.asarray(region.intersects_boxes(lo, hi), dtype=bool)
+        P[rows] = path[-1]
+        rest = brakes.at_rest(path[-1]).reshape(-1, groups).all(axis=1)
+        moving[live] = ~rest & ~hit[live]
+    return hit | moving
+
+
+def admissible_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,
+                     cells: np.ndarray) -> np.ndarray:
+    """(len(cells),) bool: braking from every corner of the cell misses every hard set
+    (see the module docstring)."""
+    n = grid.n_dims
+    corners = (np.stack(np.meshgrid(*([[-0.5, 0.5]] * n), indexing="ij"), axis=-1)
+               .reshape(-1, n) * grid.h)
+    k = corners.shape[0]
+    out = np.zeros(cells.size, dtype=bool)
+    step = max(1, CHUNK // k)
+    for start in range(0, cells.size, step):
+        part = cells[start:start + step]
+        X = (grid.centres(part)[:, None, :] + corners[None]).reshape(-1, n)
+        out[start:start + step] = ~braking_hits(regions, fields, brakes, X, groups=k)
+    return out
+
+
+@dataclass
+class BrakingFilter:
+    """The closed-loop safety filter (see the module docstring).
+
+    Attributes
+    ----------
+    grid
+        The cells.
+    brakes
+        The braking law.
+    fields
+        (N, m + 1, n) the model's fields at the cell centres (read multilinearly).
+    admissible
+        (N,) the chain's viable cells (where braking is safe from the whole cell).
+    hard
+        (N,) the cells touching a hard set.
+    values
+        (N,) the chain's value function, filled on blocked cells (scores the fallbacks).
+    regions
+        The hard sets.
+    """
+
+    grid: CellGrid
+    brakes: Brakes
+    fields: np.ndarray
+    admissible: np.ndarray
+    hard: np.ndarray
+    values: np.ndarray
+    regions: list[Any]
+
+    def field_at(self, X: np.ndarray) -> np.ndarray:
+        """(R, m + 1, n) the fields at the rows of X, multilinear between the centres."""
+        flat = self.fields.reshape(self.fields.shape[0], -1)
+        return self.grid.interpolate(flat, X).reshape(X.shape[0], *self.fields.shape[1:])
+
+    def safe(self, X: np.ndarray, U: np.ndarray, exact: bool = True) -> np.ndarray:
+        """(R,) whether holding U (R, m) from X (R, n) for one period is safe: the sub-step
+        points, each hard set grown by half the longest chord between them, miss the sets,
+        and the end is in an admissible cell or (``exact``) braking from the end point itself
+        misses them."""
+        path = held_path(self.field_at, X, U, self.brakes.period)
+        chord = max(float(np.max(np.linalg.norm(b - a, axis=1), initial=0.0))
+                    for a, b in zip(path[:-1], path[1:], strict=True))
+        ok = np.ones(X.shape[0], dtype=bool)
+        for P in path[1:]:
+            for region in self.regions:
+                ok &= ~np.asarray(region.contains(P, 0.5 * chord), dtype=bool)
+        end = path[-1]
+        ok &= _inside(end, self.grid.lo, self.grid.hi)
+        adm = ok & self.admissible[self.grid.cell_of(end)]
+        check = np.flatnonzero(ok & ~adm) if exact else np.zeros(0, dtype=np.int64)
+        if check.size:
+            adm[check] = ~braking_hits(self.regions, self.field_at, self.brakes, end[check])
+        return adm
+
+    def filter(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """(R, m): U where holding it one period is safe (:meth:`safe`); elsewhere the safe
+        control of a :data:`LEVELS`-per-input grid over the box whose end point is best for
+        the chain's value function (the brakes among them: braking keeps the robot on its own
+        braking trajectory, so it is safe wherever the robot is)."""
+        ok = self.safe(X, U)
+        if ok.all():
+            return U
+        out = U.copy()
+        bad = np.flatnonzero(~ok)
+        Xb = X[bad]
+        brake = self.brakes.control(Xb, self.field_at(Xb))
+        axes = [np.linspace(-u, u, LEVELS) for u in self.brakes.u_max]
+        grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+        R, C = bad.size, grid_u.shape[0] + 1
+        cand = np.concatenate([np.broadcast_to(grid_u, (R, C - 1, grid_u.shape[1])),
+                               brake[:, None, :]], axis=1).reshape(R * C, -1)
+        Xc = np.repeat(Xb, C, axis=0)
+        safe = self.safe(Xc, cand, exact=False).reshape(R, C)
+        none = np.flatnonzero(~safe[:, :-1].any(axis=1))
+        if none.size:  # no candidate ends in an admissible cell: test their end points
+            rows = (none[:, None] * C + np.arange(C - 1)[None]).ravel()
+            safe[none, :-1] = self.safe(Xc[rows], cand[rows]).reshape(none.size, C - 1)
+        safe[:, -1] = True
+        end = held_path(self.field_at, Xc, cand, self.brakes.period)[-1]
+        V = self.grid.interpolate(self.values, np.clip(end, self.grid.lo, self.grid.hi))
+        score = np.where(safe, V.reshape(R, C), -np.inf)
+        out[bad] = cand.reshape(R, C, -1)[np.arange(R), np.argmax(score, axis=1)]
+        return out
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        b = self.brakes
+        return {"brake_fields": self.fields, "brake_admissible": self.admissible.astype(np.uint8),
+                "brake_hard": self.hard.astype(np.uint8), "brake_values": self.values,
+                "brake_axes": b.axes,
+                "brake_rest": b.rest, "brake_u_max": b.u_max, "brake_tol": b.tol,
+                "brake_period": np.array([b.period])}
+
+    @classmethod
+    def from_arrays(cls, grid: CellGrid, arrays: dict[str, np.ndarray],
+                    problem: dict[str, Any] | None) -> BrakingFilter | None:
+        """The filter saved by :meth:`to_arrays` (None if there is none); its hard sets are
+        rebuilt from the controller's ``problem``."""
+        if "brake_fields" not in arrays or problem is None:
+            return None
+        brakes = Brakes(np.asarray(arrays["brake_axes"], dtype=np.int64),
+                        np.asarray(arrays["brake_rest"], dtype=float),
+                        np.asarray(arrays["brake_u_max"], dtype=float),
+                        float(np.asarray(arrays["brake_period"])[0]),
+                        np.asarray(arrays["brake_tol"], dtype=float))
+        return cls(grid, brakes, np.asarray(arrays["brake_fields"], dtype=float),
+                   np.asarray(arrays["brake_admissible"]).astype(bool),
+                   np.asarray(arrays["brake_hard"]).astype(bool),
+                   np.asarray(arrays["brake_values"], dtype=float),
+                   hard_regions(NavigationProblem.from_dict(problem).unsafe))
+
+
+def braking_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,
+                  blocked: np.ndarray) -> np.ndarray:
+    """(N,) the cells off ``blocked`` from which the brakes cannot keep the robot off the hard
+    ``regions``.
+
+    Screened first on the cell centres: a cell whose centre's braking sweep, grown per axis by
+    half the cell and by the largest braked cell width (the corners' trajectories stay that
+    close to the centre's when a braked-axis offset of half a cell moves the stopping point by
+    less than a cell, as for ``q'' = u - q'``: ``d stop / d v = v / (1 + v) < 1``), misses every
+    set is admissible; the others take the corner test (:func:`admissible_cells`)."""
+    cells = np.flatnonzero(~np.asarray(blocked, dtype=bool))
+    grow = 0.5 * grid.h + float(np.max(grid.h[brakes.axes]))
+    grown = [_Grown(r, grow) for r in regions]
+    near = np.zeros(cells.size, dtype=bool)
+    for start in range(0, cells.size, CHUNK):
+        part = cells[start:start + CHUNK]
+        near[start:start + CHUNK] = braking_hits(grown, fields, brakes, grid.centres(part))
+    out = np.zeros(grid.n_cells, dtype=bool)
+    out[cells[near]] = ~admissible_cells(regions, fields, grid, brakes, cells[near])
+    return out
+
+
+@dataclass
+class _Grown:
+    """A region whose box test is grown by ``grow`` (n,) per axis."""
+
+    region: Any
+    grow: np.ndarray
+
+    def intersects_boxes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        return self.region.intersects_boxes(lo - self.grow, hi + self.grow)
+
+
+def hard_regions(unsafe: list[Any]) -> list[Any]:
+    """The sets of ``unsafe`` with gamma = 0."""
+    return [r for r in unsafe if float(r.gamma) == 0.0]
+
+
+def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.all((P >= lo) & (P <= hi), axis=1)
+
+
+def braking_filter(grid: CellGrid, brakes: Brakes | None, live: np.ndarray, blocked: np.ndarray,
+                   fields: FieldsFn, values: np.ndarray, regions: list[Any]
+                   ) -> BrakingFilter | None:
+    """The closed-loop filter of a chain with ``brakes`` (None without): the model's fields at
+    every cell centre, the chain's viable cells as the admissible ones, ``blocked`` (the cells
+    touching a hard set) as the ones a held path must miss, ``values`` (N,) the filled value
+    function."""
+    if brakes is None:
+        return None
+    F = np.concatenate([np.asarray(fields(grid.centres(c)), dtype=float)
+                        for c in grid.chunks(1)])
+    return BrakingFilter(grid, brakes, F, np.asarray(live, dtype=bool),
+                         np.asarray(blocked, dtype=bool), np.asarray(values, dtype=float),
+                         list(regions))
