@@ -134,11 +134,25 @@ def braking_hits(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.nda
     Row ``g * groups + c`` is point c of group g (the corners of one cell); a group's sweep is
     the bounding box of its points at consecutive sub-steps. A group still moving after
     :data:`MAX_PERIODS` periods hits."""
+    return _brake(regions, fields, brakes, X, groups)[0]
+
+
+def stopping_points(fields: FieldsFn, brakes: Brakes, X: np.ndarray) -> np.ndarray:
+    """(R, n) where braking from the rows of X (R, n) comes to rest (NaN rows: still moving
+    after :data:`MAX_PERIODS` periods)."""
+    moving, P = _brake([], fields, brakes, X, 1)
+    P[moving] = np.nan
+    return P
+
+
+def _brake(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray, groups: int
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """(hit or still moving (G,), last points (R, n)) of :func:`braking_hits`."""
     n = X.shape[1]
     G = X.shape[0] // groups
     hit = np.zeros(G, dtype=bool)
     moving = np.ones(G, dtype=bool)
-    P = X.copy()
+    P = np.array(X, dtype=float)
     for _ in range(MAX_PERIODS):
         rows = np.flatnonzero(np.repeat(moving, groups))
         if rows.size == 0:
@@ -155,7 +169,7 @@ def braking_hits(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.nda
         P[rows] = path[-1]
         rest = brakes.at_rest(path[-1]).reshape(-1, groups).all(axis=1)
         moving[live] = ~rest & ~hit[live]
-    return hit | moving
+    return hit | moving, P
 
 
 def admissible_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,

@@ -1,0 +1,116 @@
+"""Deterministic hard-set viability for the force robot (``synthesis/chain/braking.py``).
+
+For ``q'' = u - q'`` braking with ``u = -a sign(v)`` (a = u_max) from ``v > 0`` gives
+``v(t) = (v + a) e^{-t} - a``, at rest at ``t* = ln(1 + v / a)``, after
+
+    d(v) = int_0^t* v(t) dt = v - a ln(1 + v / a)        (a = 1: v - ln(1 + v)).
+
+The brakes are sampled: held for a period T, the deadbeat law ``u = -v (1 / T - 1)`` saturates
+while ``|v| > v_s = a T / (1 - T)`` (exactly the bang-bang phase above) and below it shrinks v
+by ``rho = e^{-T} - (1 / T - 1)(1 - e^{-T})`` per period, so the sampled stopping distance
+lies in ``[d(v) - d(v_s), d(v) + v_s T / (1 - rho)]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from densnav.evaluation import evaluate
+from densnav_data.geometry import Box
+from estimation.operators import double_integrator
+from synthesis.chain.braking import brakes_for, braking_cells, stopping_points
+from synthesis.chain.grid import CellGrid
+from synthesis.chain.synthesize import synthesize_chain
+from synthesis.problem import NavigationProblem
+from synthesis.regions import parse_region
+
+
+def stopping_distance(v: np.ndarray, a: float) -> np.ndarray:
+    """d(v) of the module docstring, for |v|."""
+    v = np.abs(v)
+    return v - a * np.log1p(v / a)
+
+
+def sampled_bounds(v: np.ndarray, a: float, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of the module docstring on the sampled law's stopping distance."""
+    vs = a * T / (1.0 - T)
+    rho = math.exp(-T) - (1.0 / T - 1.0) * (1.0 - math.exp(-T))
+    d = stopping_distance(v, a)
+    return d - stopping_distance(np.array(vs), a), d + vs * T / (1.0 - rho)
+
+
+@pytest.fixture
+def robot_1d():
+    ops = double_integrator(1, damping=1.0)
+    grid = CellGrid(Box((-1.0, -1.5), (1.0, 1.5)), (40, 21))
+    return ops, grid
+
+
+@pytest.mark.parametrize("u_max, period", [(1.0, 0.1), (0.5, 0.1), (1.0, 0.01)])
+def test_braking_stops_at_the_analytic_distance(robot_1d, u_max, period):
+    ops, grid = robot_1d
+    brakes = brakes_for([None, 0], grid, np.zeros(2), np.array([u_max]), period)
+    v = np.array([-1.5, -0.7, -0.2, 0.05, 0.3, 1.0, 1.5])
+    X = np.stack([np.full(v.size, 0.2), v], axis=1)
+    stop = stopping_points(ops.fields, brakes, X)
+    travel = np.abs(stop[:, 0] - 0.2)
+    lo, hi = sampled_bounds(v, u_max, period)
+    assert np.all(np.sign(stop[:, 0] - 0.2) == np.sign(v))
+    assert np.all(travel >= lo - 1e-9) and np.all(travel <= hi + 1e-9)
+    assert np.all(np.abs(stop[:, 1]) <= brakes.tol[0])  # at rest
+    # the bang-bang phase is exact: from 1.5 at u_max = 1 the distance is 1.5 - ln 2.5
+    assert abs(stopping_distance(np.array(1.5), 1.0) - (1.5 - math.log(2.5))) < 1e-15
+
+
+def test_viable_cells_are_those_whose_corners_stop_before_the_wall(robot_1d):
+    """A wall at q >= 0.6: a cell is admissible iff its corner (q_hi, v_hi) brakes before it."""
+    ops, grid = robot_1d
+    wall = parse_region({"name": "wall", "kind": "box", "lo": [0.6, -5.0], "hi": [2.0, 5.0],
+                         "gamma": 0.0}, Box((-1.0, -1.5), (1.0, 1.5)), "test", 0)
+    period = 0.1
+    brakes = brakes_for([None, 0], grid, np.zeros(2), np.ones(1), period)
+    c = grid.centres()
+    q_hi, v_hi = c[:, 0] + 0.5 * grid.h[0], c[:, 1] + 0.5 * grid.h[1]
+    touching = q_hi >= 0.6
+    bad = braking_cells([wall], ops.fields, grid, brakes, touching)
+    lo, hi = sampled_bounds(np.maximum(v_hi, 0.0), 1.0, period)
+    surely_safe = ~touching & (q_hi + hi < 0.6)
+    surely_not = ~touching & (q_hi + lo > 0.6)
+    assert not bad[surely_safe].any()
+    assert bad[surely_not].all()
+    assert not bad[touching].any()  # blocked already, not the brakes' business
+    # the rule is not the diffusive chain's: cells moving at the wall from afar are admissible
+    assert np.any(~bad & ~touching & (c[:, 1] > 0.5))
+
+
+PILLAR = {
+    "name": "pillar-small",
+    "robot": "force",
+    "u_max": 1.0,
+    "domain": {"lo": [-1.0, -1.0, -1.5, -1.5], "hi": [1.0, 1.0, 1.5, 1.5]},
+    # launched at the pillar: the robots must brake or turn
+    "initial": {"kind": "uniform", "lo": [0.4, 0.5, -0.05, -0.6], "hi": [0.6, 0.6, 0.05, -0.4]},
+    "objective": [{"basis": {"kind": "gaussian", "center": [0.5, -0.5, 0.0, 0.0], "scale": 2.0},
+                   "weight": {"kind": "exp", "rate": 0.01}}],
+    "unsafe": [{"name": "pillar", "kind": "box", "lo": [0.35, -0.15, -5.0, -5.0],
+                "hi": [0.65, 0.15, 5.0, 5.0], "gamma": 0.0}],
+}
+
+
+@pytest.mark.slow
+def test_the_force_robot_never_enters_a_hard_pillar_in_mujoco():
+    p = NavigationProblem.from_dict(PILLAR)
+    res = synthesize_chain(p, double_integrator(2, damping=1.0), cells=[10, 10, 11, 11])
+    ctrl = res.controller
+    assert ctrl.brakes is not None
+    ev = evaluate(p, ctrl, n_rollouts=12, horizon=12.0, reference_rollouts=0, progress=False)
+    assert ev.metrics["unsafe_entry_fraction"] == 0.0
+    X = ev.rollouts.X.reshape(-1, 4)
+    assert not p.unsafe[0].contains(X).any()
+    # launched at it at 0.4-0.6 m/s, none is still heading for it at the end (on this coarse
+    # grid some stall beside the pillar instead of going round: docs/markov-chain.md section 6)
+    end = ev.rollouts.X[:, -1]
+    assert np.all((end[:, 1] < -0.15) | (np.abs(end[:, 3]) < 0.05))
