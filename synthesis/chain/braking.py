@@ -47,6 +47,10 @@ MAX_PERIODS = 100
 REST_TOL = 1e-3
 #: candidate control values per input of the filter's fallback search
 LEVELS = 9
+#: candidate values per input when a resting robot is held at rest (the 8 directions)
+STALL_LEVELS = 3
+#: a control within this fraction of u_max of the brakes' holds a resting robot at rest
+STALL_U = 1.0 / 16
 #: points per chunk of the corner simulation
 CHUNK = 1 << 17
 
@@ -209,6 +213,8 @@ class BrakingFilter:
         (N,) the chain's value function, filled on blocked cells (scores the fallbacks).
     regions
         The hard sets.
+    parking
+        (N,) the cells the chain's policy rests in (every out-rate zero).
     """
 
     grid: CellGrid
@@ -218,6 +224,7 @@ class BrakingFilter:
     hard: np.ndarray
     values: np.ndarray
     regions: list[Any]
+    parking: np.ndarray
 
     def field_at(self, X: np.ndarray) -> np.ndarray:
         """(R, m + 1, n) the fields at the rows of X, multilinear between the centres."""
@@ -245,23 +252,40 @@ class BrakingFilter:
         return adm
 
     def filter(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """(R, m): U where holding it one period is safe (:meth:`safe`); elsewhere the safe
-        control of a :data:`LEVELS`-per-input grid over the box whose end point is best for
-        the chain's value function (the brakes among them: braking keeps the robot on its own
-        braking trajectory, so it is safe wherever the robot is)."""
+        """(R, m): U where holding it one period is safe (:meth:`safe`) and it does not hold a
+        resting robot at rest; elsewhere :meth:`search`'s control.
+
+        A resting robot held at rest by the lookahead has found every one-period end point
+        lower in V: from rest the positions move by ``u dt^2 / 2`` in a period, below what the
+        multilinear V resolves, while the velocity change is read against the neighbouring
+        velocity cells. Scored after one more period of braking (:meth:`search` with
+        ``settle``), a move is compared with staying at rest where it ends; the robot moves
+        only if that is better. Robots resting on a parking cell of the chain are parked."""
         ok = self.safe(X, U)
-        if ok.all():
-            return U
+        brake = self.brakes.control(X, self.field_at(X))
+        stall = ok & self.brakes.at_rest(X) & np.all(
+            np.abs(U - brake) <= STALL_U * self.brakes.u_max, axis=1)
+        stall &= ~self.parking[self.grid.cell_of(X)]
+        stall[stall] = self._uphill(X[stall])
         out = U.copy()
-        bad = np.flatnonzero(~ok)
-        Xb = X[bad]
-        brake = self.brakes.control(Xb, self.field_at(Xb))
-        axes = [np.linspace(-u, u, LEVELS) for u in self.brakes.u_max]
+        for rows, settle, levels in ((np.flatnonzero(~ok), False, LEVELS),
+                                     (np.flatnonzero(stall), True, STALL_LEVELS)):
+            if rows.size:
+                out[rows] = self.search(X[rows], brake[rows], settle, levels)
+        return out
+
+    def search(self, X: np.ndarray, brake: np.ndarray, settle: bool, levels: int = LEVELS
+               ) -> np.ndarray:
+        """(R, m) the safe control of a ``levels``-per-input grid over the box, or the brakes
+        ``brake`` (R, m) (safe wherever the robot is: braking keeps it on its own braking
+        trajectory), whose end point after one period is best for V; with ``settle`` the
+        better of that end point and the one after a further period of braking."""
+        axes = [np.linspace(-u, u, levels) for u in self.brakes.u_max]
         grid_u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
-        R, C = bad.size, grid_u.shape[0] + 1
+        R, C = X.shape[0], grid_u.shape[0] + 1
         cand = np.concatenate([np.broadcast_to(grid_u, (R, C - 1, grid_u.shape[1])),
                                brake[:, None, :]], axis=1).reshape(R * C, -1)
-        Xc = np.repeat(Xb, C, axis=0)
+        Xc = np.repeat(X, C, axis=0)
         safe = self.safe(Xc, cand, exact=False).reshape(R, C)
         none = np.flatnonzero(~safe[:, :-1].any(axis=1))
         if none.size:  # no candidate ends in an admissible cell: test their end points
@@ -269,15 +293,40 @@ class BrakingFilter:
             safe[none, :-1] = self.safe(Xc[rows], cand[rows]).reshape(none.size, C - 1)
         safe[:, -1] = True
         end = held_path(self.field_at, Xc, cand, self.brakes.period)[-1]
-        V = self.grid.interpolate(self.values, np.clip(end, self.grid.lo, self.grid.hi))
+        V = self._value(end)
+        if settle:
+            stop = held_path(self.field_at, end, self.brakes.control(end, self.field_at(end)),
+                             self.brakes.period)[-1]
+            V = np.maximum(V, self._value(stop))
         score = np.where(safe, V.reshape(R, C), -np.inf)
-        out[bad] = cand.reshape(R, C, -1)[np.arange(R), np.argmax(score, axis=1)]
-        return out
+        score[:, -1] += 1e-9 * np.abs(score[:, -1])  # staying wins ties
+        return cand.reshape(R, C, -1)[np.arange(R), np.argmax(score, axis=1)]
+
+    def _uphill(self, X: np.ndarray) -> np.ndarray:
+        """(R,) whether V at rest rises in some direction of the axes no input moves (a
+        probe of a tenth of a cell in each of the 3^k - 1 directions): a robot resting at a
+        maximum of its resting V is parked, not stalled."""
+        if X.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        n = X.shape[1]
+        free = np.setdiff1d(np.arange(n), self.brakes.axes)
+        dirs = np.stack(np.meshgrid(*([[-1.0, 0.0, 1.0]] * free.size), indexing="ij"),
+                        axis=-1).reshape(-1, free.size)
+        dirs = dirs[np.any(dirs != 0, axis=1)]
+        step = np.zeros((dirs.shape[0], n))
+        step[:, free] = dirs * 0.1 * self.grid.h[free]
+        here = self._value(X)
+        probe = self._value((X[:, None, :] + step[None]).reshape(-1, n)).reshape(X.shape[0], -1)
+        return np.any(probe > here[:, None] + 1e-9 * np.abs(here[:, None]), axis=1)
+
+    def _value(self, P: np.ndarray) -> np.ndarray:
+        return self.grid.interpolate(self.values, np.clip(P, self.grid.lo, self.grid.hi))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         b = self.brakes
         return {"brake_fields": self.fields, "brake_admissible": self.admissible.astype(np.uint8),
                 "brake_hard": self.hard.astype(np.uint8), "brake_values": self.values,
+                "brake_parking": self.parking.astype(np.uint8),
                 "brake_axes": b.axes,
                 "brake_rest": b.rest, "brake_u_max": b.u_max, "brake_tol": b.tol,
                 "brake_period": np.array([b.period])}
@@ -298,7 +347,8 @@ class BrakingFilter:
                    np.asarray(arrays["brake_admissible"]).astype(bool),
                    np.asarray(arrays["brake_hard"]).astype(bool),
                    np.asarray(arrays["brake_values"], dtype=float),
-                   hard_regions(NavigationProblem.from_dict(problem).unsafe))
+                   hard_regions(NavigationProblem.from_dict(problem).unsafe),
+                   np.asarray(arrays["brake_parking"]).astype(bool))
 
 
 def braking_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,
@@ -344,16 +394,16 @@ def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def braking_filter(grid: CellGrid, brakes: Brakes | None, live: np.ndarray, blocked: np.ndarray,
-                   fields: FieldsFn, values: np.ndarray, regions: list[Any]
-                   ) -> BrakingFilter | None:
+                   fields: FieldsFn, values: np.ndarray, regions: list[Any],
+                   parking: np.ndarray) -> BrakingFilter | None:
     """The closed-loop filter of a chain with ``brakes`` (None without): the model's fields at
     every cell centre, the chain's viable cells as the admissible ones, ``blocked`` (the cells
     touching a hard set) as the ones a held path must miss, ``values`` (N,) the filled value
-    function."""
+    function, ``parking`` (N,) the cells the policy rests in."""
     if brakes is None:
         return None
     F = np.concatenate([np.asarray(fields(grid.centres(c)), dtype=float)
                         for c in grid.chunks(1)])
     return BrakingFilter(grid, brakes, F, np.asarray(live, dtype=bool),
                          np.asarray(blocked, dtype=bool), np.asarray(values, dtype=float),
-                         list(regions))
+                         list(regions), np.asarray(parking, dtype=bool))

@@ -18,6 +18,10 @@ inputs' atom counts); its rates are the fixed rates plus each input's atom rates
   another input is principal for: a fitted model's small cross terms, 1e-4 m/s on the flow
   robot, would otherwise forbid every control that cancels an outward drift at a corner and,
   cell by cell, make half the box non-viable). The box is the model's domain, not an obstacle.
+* for a robot with inertia (``braking``, :mod:`synthesis.chain.braking`) hard-set viability is
+  deterministic instead: the cells the brakes cannot stop before a hard set are not viable,
+  and drift into a non-viable cell is reflected rather than spreading non-viability (its
+  occupancy-weighted rate ``braked_rate`` is reported).
 
 A policy gives each cell weights over the actions (a row summing to 1). Its value function
 and occupancy are one sparse solve each: ``(lambda I - Q) V = b`` and

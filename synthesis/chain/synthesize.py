@@ -280,10 +280,12 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
             "principal_inputs": chain.rates.principal,
             "occupation_bounds": [c.gamma for c in chain.constraints],
             "operators": getattr(operators, "name", type(operators).__name__)}
-    lookahead = _lookahead(chain, policy, solution.evaluation.V, fields, hold)
+    parking = chain.recurrent_cells(policy) if hold > 0 else None
+    lookahead = _lookahead(chain, parking, solution.evaluation.V, fields, hold)
+    still = chain.live & (chain.out_rates(policy).sum(axis=1) <= 0.0)  # the chain rests there
     brakes = (braking_filter(grid, chain.brakes, chain.live, chain.blocked, fields,
                              filled_values(chain, solution.evaluation.V),
-                             hard_regions(problem.unsafe)) if hold > 0 else None)
+                             hard_regions(problem.unsafe), still) if hold > 0 else None)
     return ChainController(
         grid, chain.controls(policy), chain.rates.u_max, value=solution.evaluation.V,
         occupancy=solution.evaluation.rho,
@@ -296,7 +298,8 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
         info=info)
 
 
-def _lookahead(chain: ControlledChain, policy: Policy, V: np.ndarray, fields: Callable,
+def _lookahead(chain: ControlledChain, parking: np.ndarray | None, V: np.ndarray,
+               fields: Callable,
                hold: float) -> Lookahead | None:
     """The one-period lookahead of a sampled controller (:mod:`synthesis.chain.lookahead`):
     on cells within one period's travel of a blocked cell or of a parking cell (a cell of a
@@ -305,7 +308,6 @@ def _lookahead(chain: ControlledChain, policy: Policy, V: np.ndarray, fields: Ca
     if hold <= 0:
         return None
     grid = chain.grid
-    parking = chain.recurrent_cells(policy)
     reach = hold * speed_bounds(fields, grid, chain.rates.u_max)
     zone = lookahead_zone(grid, parking | ~chain.live, reach)
     F = np.zeros((grid.n_cells, chain.n_inputs + 1, grid.n_dims))
