@@ -192,7 +192,7 @@ class Bootstrap:
         d = self.dictionary
 
         def fields(X: np.ndarray) -> np.ndarray:
-            return np.einsum("jkd,nd->njk", coef, d.eval(X))
+            return np.einsum("jkd,nd->njk", coef, d.eval(X), optimize=True)
 
         return VectorFieldOperators(fields, d.n_dims, coef.shape[0] - 1,
                                     name=f"bootstrap:{b}:{d.spec}")

@@ -135,7 +135,7 @@ class OperatorModel:
 
     def fields(self, X: np.ndarray) -> np.ndarray:
         """Regressed vector fields (N, m+1, n) at the rows of X."""
-        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary.eval(X))
+        return np.einsum("jkd,nd->njk", self.fields_, self.dictionary.eval(X), optimize=True)
 
     def operators(self, mode: str = "fields") -> GeneratorOperators:
         """A ``GeneratorOperators`` for synthesis (see the module docstring)."""
