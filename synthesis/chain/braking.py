@@ -132,46 +132,52 @@ def held_path(fields: FieldsFn, X: np.ndarray, U: np.ndarray, period: float) -> 
 
 
 def braking_hits(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray,
-                 groups: int = 1) -> np.ndarray:
-    """(R / groups,) whether braking from the rows of X (R, n) sweeps into a hard set.
+                 groups: int = 1, members: np.ndarray | None = None) -> np.ndarray:
+    """(G,) whether braking from the rows of X (R, n) sweeps into a hard set.
 
-    Row ``g * groups + c`` is point c of group g (the corners of one cell); a group's sweep is
-    the bounding box of its points at consecutive sub-steps. A group still moving after
-    :data:`MAX_PERIODS` periods hits."""
-    return _brake(regions, fields, brakes, X, groups)[0]
+    By default row ``g * groups + c`` is point c of group g (R / groups groups); ``members``
+    (G, k) instead lists the rows of each group (shared rows are simulated once: the corners
+    of neighbouring cells). A group's sweep is the bounding box of its points at consecutive
+    sub-steps; a group still moving after :data:`MAX_PERIODS` periods hits."""
+    if members is None:
+        members = np.arange(X.shape[0]).reshape(-1, groups)
+    return _brake(regions, fields, brakes, X, members)[0]
 
 
 def stopping_points(fields: FieldsFn, brakes: Brakes, X: np.ndarray) -> np.ndarray:
     """(R, n) where braking from the rows of X (R, n) comes to rest (NaN rows: still moving
     after :data:`MAX_PERIODS` periods)."""
-    moving, P = _brake([], fields, brakes, X, 1)
+    moving, P = _brake([], fields, brakes, X, np.arange(X.shape[0])[:, None])
     P[moving] = np.nan
     return P
 
 
-def _brake(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray, groups: int
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """(hit or still moving (G,), last points (R, n)) of :func:`braking_hits`."""
-    n = X.shape[1]
-    G = X.shape[0] // groups
+def _brake(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray,
+           members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(hit or still moving (G,), last points (R, n)) of :func:`braking_hits`: a row is
+    simulated while one of its groups is moving."""
+    G = members.shape[0]
     hit = np.zeros(G, dtype=bool)
     moving = np.ones(G, dtype=bool)
     P = np.array(X, dtype=float)
+    where = np.full(P.shape[0], -1, dtype=np.int64)
     for _ in range(MAX_PERIODS):
-        rows = np.flatnonzero(np.repeat(moving, groups))
+        live = np.flatnonzero(moving)
+        rows = np.unique(members[live])
         if rows.size == 0:
             break
+        where[rows] = np.arange(rows.size)
+        local = where[members[live]]  # (L, k) positions in the simulated rows
         Xr = P[rows]
         U = brakes.control(Xr, np.asarray(fields(Xr), dtype=float))
         path = held_path(fields, Xr, U, brakes.period)
-        live = np.flatnonzero(moving)
         for a, b in zip(path[:-1], path[1:], strict=True):
-            lo = np.minimum(a, b).reshape(-1, groups, n).min(axis=1)
-            hi = np.maximum(a, b).reshape(-1, groups, n).max(axis=1)
+            lo = np.minimum(a, b)[local].min(axis=1)
+            hi = np.maximum(a, b)[local].max(axis=1)
             for region in regions:
                 hit[live] |= np.asarray(region.intersects_boxes(lo, hi), dtype=bool)
         P[rows] = path[-1]
-        rest = brakes.at_rest(path[-1]).reshape(-1, groups).all(axis=1)
+        rest = brakes.at_rest(path[-1])[local].all(axis=1)
         moving[live] = ~rest & ~hit[live]
     return hit | moving, P
 
@@ -179,17 +185,22 @@ def _brake(regions: list[Any], fields: FieldsFn, brakes: Brakes, X: np.ndarray, 
 def admissible_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,
                      cells: np.ndarray) -> np.ndarray:
     """(len(cells),) bool: braking from every corner of the cell misses every hard set
-    (see the module docstring)."""
+    (see the module docstring). A corner shared by cells of one chunk is simulated once."""
     n = grid.n_dims
-    corners = (np.stack(np.meshgrid(*([[-0.5, 0.5]] * n), indexing="ij"), axis=-1)
-               .reshape(-1, n) * grid.h)
-    k = corners.shape[0]
+    offsets = np.stack(np.meshgrid(*([[0, 1]] * n), indexing="ij"), axis=-1).reshape(-1, n)
+    k = offsets.shape[0]
+    lattice = np.asarray(grid.shape) + 1
     out = np.zeros(cells.size, dtype=bool)
     step = max(1, CHUNK // k)
     for start in range(0, cells.size, step):
         part = cells[start:start + step]
-        X = (grid.centres(part)[:, None, :] + corners[None]).reshape(-1, n)
-        out[start:start + step] = ~braking_hits(regions, fields, brakes, X, groups=k)
+        index = np.stack(np.unravel_index(part, grid.shape), axis=1)  # (C, n)
+        vertex = np.ravel_multi_index((index[:, None, :] + offsets[None]).reshape(-1, n).T,
+                                      lattice)
+        unique, members = np.unique(vertex, return_inverse=True)
+        X = np.asarray(grid.box.lo) + np.stack(np.unravel_index(unique, lattice), axis=1) * grid.h
+        out[start:start + step] = ~braking_hits(regions, fields, brakes, X,
+                                                members=members.reshape(-1, k))
     return out
 
 
