@@ -279,7 +279,10 @@ def _proportional_barrier(problem: Any, X0: np.ndarray, ctx: BenchContext) -> Me
     """The proportional baseline behind the same barrier filter the paper program uses on hard
     obstacles (so the table separates what the filter does from what the program does)."""
     if not _hard_velocity_problem(problem):
-        return MethodOutcome(status="n/a: no hard unsafe set (identical to proportional)")
+        why = ("the control-barrier filter is built for the velocity robot x' = u (robot "
+               f"{problem.robot!r})" if any(float(r.gamma) == 0.0 for r in problem.unsafe)
+               else "no hard unsafe set (identical to proportional)")
+        return MethodOutcome(status=f"n/a: {why}")
     t0 = time.perf_counter()
     policy = BarrierFilter(make_baseline("proportional", problem,
                                          **ctx.options("proportional")), problem)
