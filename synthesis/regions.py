@@ -141,6 +141,10 @@ class Region:
         """Penetration depth (N,) and its gradient (N, n) (the shape's ``depth``)."""
         return self.shape.depth(X)
 
+    def distance(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Euclidean distance (N,) to the region (0 inside) and its gradient (the shape's)."""
+        return self.shape.distance(X)
+
     def intersects_boxes(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(N,) whether the region meets each closed box ``[lo_k, hi_k]`` (the shape's)."""
         return self.shape.intersects_boxes(lo, hi)

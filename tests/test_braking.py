@@ -114,3 +114,26 @@ def test_the_force_robot_never_enters_a_hard_pillar_in_mujoco():
     # grid some stall beside the pillar instead of going round: docs/markov-chain.md section 6)
     end = ev.rollouts.X[:, -1]
     assert np.all((end[:, 1] < -0.15) | (np.abs(end[:, 3]) < 0.05))
+
+
+def test_the_filter_decides_each_robot_on_its_own_path():
+    """A robot's filtered control does not depend on the other robots in the batch (a fast
+    robot's chord once grew every robot's sets), and a held control whose path would enter
+    the pillar is replaced."""
+    p = NavigationProblem.from_dict(PILLAR)
+    filt = synthesize_chain(p, double_integrator(2, damping=1.0),
+                            cells=[10, 10, 11, 11]).controller.brakes
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(0.2, 0.8, 24), rng.uniform(0.2, 0.8, 24),
+                         rng.uniform(-0.6, 0.6, 24), rng.uniform(-1.2, 0.0, 24)])
+    X[0] = [0.5, 0.2, 0.0, -1.4]  # fast, just above the pillar, heading down into it
+    U = np.tile([0.0, -1.0], (24, 1))
+    together = filt.filter(X, U)
+    alone = np.vstack([filt.filter(X[i:i + 1], U[i:i + 1]) for i in range(24)])
+    np.testing.assert_array_equal(together, alone)
+    assert not filt.safe(X[:1], U[:1])[0] and together[0, 1] > -1.0
+    # at rest 0.01 from the pillar's face: safe on its own, and still safe beside a robot
+    # whose quarter-period chord (~0.035) is wider than that gap
+    slow = np.array([[0.5, 0.16, 0.0, 0.0]])
+    pair = filt.safe(np.vstack([X[:1], slow]), np.vstack([U[:1], [[0.0, 0.0]]]))
+    assert filt.safe(slow, np.zeros((1, 2)))[0] and pair[1]

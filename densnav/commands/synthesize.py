@@ -170,10 +170,10 @@ def operators_for(model: str, mode: str, problem: Any) -> Any:
         return analytic_operators(problem)
     operators = load_operators(model, mode)
     if model.startswith("analytic:") and int(operators.n_dims) == problem.box.n:
-        gap = fields_gap(operators, analytic_operators(problem), problem)
+        robot = analytic_operators(problem)
+        gap = fields_gap(operators, robot, problem)
         if gap > 1e-9:
-            robot = analytic_operators(problem).name
-            print(f"warning: {model} is not the dynamics of the problem's robot ({robot}): "
+            print(f"warning: {model} is not the dynamics of the problem's robot ({robot.name}): "
                   f"the fields differ by {gap:.3g} (RMS relative over the box); "
                   f"--model {ROBOT_MODEL} uses the robot's", file=sys.stderr)
     return operators

@@ -243,17 +243,18 @@ class BrakingFilter:
         return self.grid.interpolate(flat, X).reshape(X.shape[0], *self.fields.shape[1:])
 
     def safe(self, X: np.ndarray, U: np.ndarray, exact: bool = True) -> np.ndarray:
-        """(R,) whether holding U (R, m) from X (R, n) for one period is safe: the sub-step
-        points, each hard set grown by half the longest chord between them, miss the sets,
-        and the end is in an admissible cell or (``exact``) braking from the end point itself
-        misses them."""
+        """(R,) whether holding U (R, m) from X (R, n) for one period is safe: every sub-step
+        point lies farther from each hard set than half the row's longest chord between them
+        (so the segments miss the sets), and the end is in an admissible cell or (``exact``)
+        braking from the end point itself misses them. Each row is decided on its own path
+        alone, whatever else is in the batch."""
         path = held_path(self.field_at, X, U, self.brakes.period)
-        chord = max(float(np.max(np.linalg.norm(b - a, axis=1), initial=0.0))
-                    for a, b in zip(path[:-1], path[1:], strict=True))
+        chord = np.max([np.linalg.norm(b - a, axis=1)
+                        for a, b in zip(path[:-1], path[1:], strict=True)], axis=0)
         ok = np.ones(X.shape[0], dtype=bool)
-        for P in path[1:]:
+        for P in path:
             for region in self.regions:
-                ok &= ~np.asarray(region.contains(P, 0.5 * chord), dtype=bool)
+                ok &= np.asarray(region.distance(P)[0]) > 0.5 * chord
         end = path[-1]
         ok &= _inside(end, self.grid.lo, self.grid.hi)
         adm = ok & self.admissible[self.grid.cell_of(end)]
