@@ -60,6 +60,11 @@ class InitialDensity:
             self._mass = float(q.integrate(self.pdf(q.points)))
         return self._mass
 
+    def cell_masses(self, grid: Any, nodes: int) -> np.ndarray:
+        """(N,) ``int_{cell i} delta_0`` over the cells of ``grid`` (a
+        :class:`synthesis.chain.grid.CellGrid`): the Gauss rule of ``nodes`` per axis."""
+        return grid.cell_average(self.pdf, nodes) * grid.cell_volume
+
     def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """``size`` i.i.d. draws from delta_0 / mass (rejection sampling on the support box)."""
         sup = self._support_box()
@@ -124,6 +129,20 @@ class UniformDensity(InitialDensity):
 
     def _support_box(self):
         return self.region
+
+    def cell_masses(self, grid: Any, nodes: int) -> np.ndarray:
+        """Exact: each cell's overlap with the support box times the density (a Gauss rule
+        weighs a discontinuous pdf by which nodes fall inside: on force-pillar's velocity
+        cells, 2 nodes inside a support of 0.1 in a cell of 0.143, it doubled the mass)."""
+        lo = np.maximum(self.region.lo_array, np.maximum(self.box.lo_array, grid.lo))
+        hi = np.minimum(self.region.hi_array, np.minimum(self.box.hi_array, grid.hi))
+        out = np.ones(())
+        for d in range(grid.n_dims):
+            edges = grid.lo[d] + grid.h[d] * np.arange(grid.shape[d] + 1)
+            overlap = np.clip(np.minimum(edges[1:], hi[d]) - np.maximum(edges[:-1], lo[d]),
+                              0.0, None)
+            out = np.multiply.outer(out, overlap)
+        return out.ravel() * (self.scale * self.amplitude)
 
     @property
     def mass(self):

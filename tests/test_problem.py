@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from densnav.benchmark import SUITE_DIR
 from densnav_data.errors import DensnavError
 from estimation.quadrature import box_quadrature
+from synthesis.chain.grid import CellGrid
 from synthesis.problem import NavigationProblem
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "synthesis" / "problems"
@@ -238,3 +240,22 @@ def test_robot_kind_gives_the_inputs_and_u_max_is_one_array_of_them():
                                     "scale": 2.0}, "weight": {"kind": "exp", "rate": 0.01}}]
     custom = NavigationProblem.from_dict(spec)
     assert custom.robot_kind.name == "force" and custom.n_inputs == 2
+
+
+def test_uniform_cell_masses_are_the_exact_overlaps():
+    """A uniform delta_0 narrower than a cell: each cell gets its overlap volume times the
+    density, and the masses sum to int delta_0; the 2-point Gauss rule counts the whole
+    velocity cell when both nodes fall in the +-0.05 support (0.143 for 0.1 per velocity axis,
+    about twice the mass)."""
+    p = NavigationProblem.from_toml(SUITE_DIR / "force-pillar.toml")
+    grid = CellGrid.from_cells(p.box, [22, 22, 21, 21])
+    d = p.initial.cell_masses(grid, 2)
+    assert d.sum() == pytest.approx(p.initial.mass, rel=1e-12)
+    gauss = grid.cell_average(p.initial.pdf, 2) * grid.cell_volume
+    assert gauss.sum() > 1.5 * p.initial.mass
+    # the velocity cell centred on v = 0 holds the whole support on both velocity axes
+    assert d.reshape(grid.shape)[:, :, 10, 10].sum() == pytest.approx(p.initial.mass, rel=1e-12)
+    # a position cell inside [0.35, 0.65] x [0.45, 0.65]: its full area times 0.1 x 0.1
+    density = p.initial.mass / (0.3 * 0.2 * 0.1 * 0.1)
+    centre = grid.cell_of(np.array([[0.5, 0.55, 0.0, 0.0]]))[0]
+    assert d[centre] == pytest.approx(grid.h[0] * grid.h[1] * 0.01 * density, rel=1e-12)

@@ -79,26 +79,6 @@ def cell_nodes(n: int) -> int:
     return CELL_NODES.get(n, CELL_NODES_HIGH_DIM)
 
 
-def initial_masses(initial: Any, grid: CellGrid, nodes: int) -> np.ndarray:
-    """(N,) ``d_i = int_{cell i} delta_0``: exact for a uniform density on a box (the cell's
-    overlap with the box times the density; a Gauss rule weighs a discontinuous pdf by which
-    nodes fall inside: on force-pillar's velocity cells, 2 nodes inside a support of 0.1 in a
-    cell of 0.143, it doubled the mass), the Gauss rule of ``nodes`` per axis otherwise."""
-    region = getattr(initial, "region", None)
-    if initial.kind != "uniform" or region is None:
-        return grid.cell_average(initial.pdf, nodes) * grid.cell_volume
-    lo = np.maximum(region.lo_array, grid.lo)
-    hi = np.minimum(region.hi_array, grid.hi)
-    if np.any(hi <= lo):
-        return np.zeros(grid.n_cells)
-    out = np.ones(())
-    for d in range(grid.n_dims):
-        edges = grid.lo[d] + grid.h[d] * np.arange(grid.shape[d] + 1)
-        overlap = np.clip(np.minimum(edges[1:], hi[d]) - np.maximum(edges[:-1], lo[d]), 0.0, None)
-        out = np.multiply.outer(out, overlap)
-    return out.ravel() * (float(initial.mass) / float(region.volume))
-
-
 def cell_boxes(grid: CellGrid, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = grid.centres(cells)
     return c - 0.5 * grid.h, c + 0.5 * grid.h
@@ -214,7 +194,7 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
     rates = upwind_rates(fields, grid, u_max, n_inputs=n_inputs, face_nodes=face_nodes)
     nodes = cell_nodes(grid.n_dims)
     b = grid.cell_average(reward, nodes)
-    d = initial_masses(problem.initial, grid, nodes)
+    d = problem.initial.cell_masses(grid, nodes)
     blocked = np.zeros(grid.n_cells, dtype=bool)
     constraints = []
     hard = hard_regions(problem.unsafe)

@@ -90,7 +90,7 @@ def _static_chain(problem: Any, fields: Any, grid: Any, m: int, hold: float,
     """The chain with the fixed hard sets blocked (and held-control masks near them)."""
     u_max = problem.u_max_vector(m)
     rates = upwind_rates(fields, grid, u_max, n_inputs=m, face_nodes=2)
-    d = grid.cell_average(problem.initial.pdf, cell_nodes(grid.n_dims)) * grid.cell_volume
+    d = problem.initial.cell_masses(grid, cell_nodes(grid.n_dims))
     hard = [r for r in problem.unsafe if not r.moving]
     if any(float(r.gamma) > 0 for r in problem.unsafe):
         bad = next(r for r in problem.unsafe if float(r.gamma) > 0)
