@@ -13,6 +13,7 @@ lies in ``[d(v) - d(v_s), d(v) + v_s T / (1 - rho)]``.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -21,8 +22,12 @@ import pytest
 from densnav.evaluation import evaluate
 from densnav_data.geometry import Box
 from estimation.operators import double_integrator
-from synthesis.chain.braking import brakes_for, braking_cells, stopping_points
+from synthesis.chain.braking import brakes_for, braking_cells, free_cells, stopping_points
+from synthesis.chain.build import build_chain
+from synthesis.chain.chain import Policy
 from synthesis.chain.grid import CellGrid
+from synthesis.chain.iteration import action_scores
+from synthesis.chain.rates import RATE_TOL
 from synthesis.chain.synthesize import synthesize_chain
 from synthesis.problem import NavigationProblem
 from synthesis.regions import parse_region
@@ -137,3 +142,79 @@ def test_the_filter_decides_each_robot_on_its_own_path():
     slow = np.array([[0.5, 0.16, 0.0, 0.0]])
     pair = filt.safe(np.vstack([X[:1], slow]), np.vstack([U[:1], [[0.0, 0.0]]]))
     assert filt.safe(slow, np.zeros((1, 2)))[0] and pair[1]
+
+
+def test_free_cells_are_safe_by_the_full_path_check():
+    """The filter's shortcut (:func:`free_cells`: every held control is safe for a period)
+    agrees with the held-path check it skips, at random states and controls of the free
+    cells; it covers cells far from the pillar and none touching it or the box's faces."""
+    p = NavigationProblem.from_dict(PILLAR)
+    filt = synthesize_chain(p, double_integrator(2, damping=1.0),
+                            cells=[10, 10, 11, 11]).controller.brakes
+    grid = filt.grid
+    free = np.flatnonzero(filt.free)
+    assert 0 < free.size < np.count_nonzero(filt.admissible)
+    assert not filt.free[filt.hard].any()
+    index = grid.multi_index(free)
+    assert np.all((index > 0) & (index < np.asarray(grid.shape) - 1))
+    rng = np.random.default_rng(5)
+    cells = rng.choice(free, 400)
+    X = grid.centres(cells) + rng.uniform(-0.5, 0.5, (400, 4)) * grid.h
+    U = rng.choice([-1.0, 0.0, 1.0], (400, 2))  # the control box's corners and centre
+    looking = copy.copy(filt)
+    looking.free = np.zeros_like(filt.free)  # every row takes the held-path check
+    assert looking.safe(X, U).all()
+    # and the shortcut is the speed bound's: a filter with a faster model frees fewer cells
+    fast = free_cells(grid, 3.0 * filt.fields, filt.admissible, filt.brakes)
+    assert np.count_nonzero(fast) < free.size and not fast[~filt.free].any()
+
+
+def test_greedy_scores_are_the_operators_on_a_braked_chain_with_cross_terms():
+    """Policy iteration's action scores are the generator its evaluation uses: on viable cells,
+    ``score(a) - score(b) = (Q_a V - Q_b V)_i`` for every pair of allowed actions. A fitted
+    model's input fields have small cross terms on the positions; rates below the rate
+    tolerance into non-viable cells are allowed and dropped by the operator, and once scored
+    against the filled (very low) values of those cells they made policy iteration cycle on
+    a noisy fit of ``force-pillar``. And the viability fixpoint iterates with brakes (it once
+    stopped after one pass, leaving actions into cells that lost viability for want of
+    admissible actions allowed, their rates silently reflected by the operator)."""
+    p = NavigationProblem.from_dict(PILLAR)
+    base = double_integrator(2, damping=1.0).fields
+
+    def fields(X):
+        F = np.array(base(X), dtype=float)
+        F[:, 1:, :2] += 1e-13  # minor rates of every input on both positions, below RATE_TOL
+        return F
+
+    grid = CellGrid.from_cells(p.box, [10, 10, 11, 11])
+    chain = build_chain(p, fields, grid, n_inputs=2)
+    assert chain.brakes is not None
+    live = chain.live_cells
+    # the chain's own rule: no allowed atom of a viable cell moves mass into a non-viable one
+    # (beyond the rate tolerance), also where a cell lost viability for want of actions
+    tol = RATE_TOL * chain.rates.max_rate()
+    A = chain.allowed.reshape(-1, *chain.action_shape)
+    for j, inp in enumerate(chain.rates.inputs):
+        nb = chain.neighbours[:, inp.slots]
+        dead = (nb >= 0) & ~chain.live[np.maximum(nb, 0)]
+        atom_ok = A.any(axis=tuple(a + 1 for a in range(chain.n_inputs) if a != j))
+        into = np.where(dead[:, None, :] & atom_ok[:, :, None], inp.rates, 0.0)[live]
+        assert into.max() <= tol
+    rng = np.random.default_rng(0)
+    V = np.full(grid.n_cells, np.nan)
+    V[live] = rng.uniform(0.0, 1.0, live.size)
+    S = action_scores(chain, V)
+    edge = live[chain.braked_rate[live] > 0]  # viable cells beside non-viable ones
+    assert edge.size > 0
+    actions = [0, chain.n_actions // 2, chain.n_actions - 1]
+    QV = {}
+    for a in actions:
+        A = chain.operator(Policy.from_indices(np.full(grid.n_cells, a), chain.n_actions))
+        QV[a] = chain.discount * V[live] - A @ V[live]  # (Q_a V) on the viable cells
+    pos = chain.position
+    for a in actions[1:]:
+        both = edge[chain.allowed[edge, a] & chain.allowed[edge, actions[0]]]
+        assert both.size > 0
+        want = QV[a][pos[both]] - QV[actions[0]][pos[both]]
+        np.testing.assert_allclose(S[both, a] - S[both, actions[0]], want, rtol=0,
+                                   atol=1e-14 * np.abs(want).max())

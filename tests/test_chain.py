@@ -271,6 +271,7 @@ def test_grid_interpolation_is_multilinear_between_centres(shape):
     ref = RegularGridInterpolator(g.axes(), V.reshape(*shape, 3), method="linear",
                                   bounds_error=False, fill_value=None)(X)
     np.testing.assert_allclose(g.interpolate(V, X), ref, rtol=0, atol=1e-13)
-    held = sum(w[:, None] * V[c] for c, w in g.corners(X, extrapolate=False))
+    cells, w = g.stencil(X, extrapolate=False)
+    held = np.einsum("rc,rck->rk", w, V[cells])
     inner = np.clip(X, [a[0] for a in g.axes()], [a[-1] for a in g.axes()])
     np.testing.assert_allclose(held, g.interpolate(V, inner), rtol=0, atol=1e-13)

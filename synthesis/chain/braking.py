@@ -30,10 +30,11 @@ and are left exactly as they were.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import maximum_filter, minimum_filter
 
 from synthesis.actuation import saturate
 from synthesis.chain.grid import CellGrid
@@ -236,6 +237,10 @@ class BrakingFilter:
     values: np.ndarray
     regions: list[Any]
     parking: np.ndarray
+    free: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.free = free_cells(self.grid, self.fields, self.admissible, self.brakes)
 
     def field_at(self, X: np.ndarray) -> np.ndarray:
         """(R, m + 1, n) the fields at the rows of X, multilinear between the centres."""
@@ -248,6 +253,15 @@ class BrakingFilter:
         (so the segments miss the sets), and the end is in an admissible cell or (``exact``)
         braking from the end point itself misses them. Each row is decided on its own path
         alone, whatever else is in the batch."""
+        ok = self.free[self.grid.cell_of(X)]
+        rest = np.flatnonzero(~ok)
+        if rest.size:
+            ok[rest] = self._held(X[rest], U[rest], exact)[0]
+        return ok
+
+    def _held(self, X: np.ndarray, U: np.ndarray, exact: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`safe`'s answer (R,) by the held path, the end points (R, n) of the held
+        period)."""
         path = held_path(self.field_at, X, U, self.brakes.period)
         chord = np.max([np.linalg.norm(b - a, axis=1)
                         for a, b in zip(path[:-1], path[1:], strict=True)], axis=0)
@@ -261,7 +275,7 @@ class BrakingFilter:
         check = np.flatnonzero(ok & ~adm) if exact else np.zeros(0, dtype=np.int64)
         if check.size:
             adm[check] = ~braking_hits(self.regions, self.field_at, self.brakes, end[check])
-        return adm
+        return adm, end
 
     def filter(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """(R, m): U where holding it one period is safe (:meth:`safe`) and it does not hold a
@@ -274,10 +288,11 @@ class BrakingFilter:
         ``settle``), a move is compared with staying at rest where it ends; the robot moves
         only if that is better. Robots resting on a parking cell of the chain are parked."""
         ok = self.safe(X, U)
-        brake = self.brakes.control(X, self.field_at(X))
-        stall = ok & self.brakes.at_rest(X) & np.all(
-            np.abs(U - brake) <= STALL_U * self.brakes.u_max, axis=1)
-        stall &= ~self.parking[self.grid.cell_of(X)]
+        # the brakes are needed where the robot rests off a parking cell or U is unsafe
+        need = ~ok | (self.brakes.at_rest(X) & ~self.parking[self.grid.cell_of(X)])
+        brake = np.zeros_like(U)
+        brake[need] = self.brakes.control(X[need], self.field_at(X[need]))
+        stall = ok & need & np.all(np.abs(U - brake) <= STALL_U * self.brakes.u_max, axis=1)
         stall[stall] = self._uphill(X[stall])
         out = U.copy()
         for rows, settle, levels in ((np.flatnonzero(~ok), False, LEVELS),
@@ -298,13 +313,13 @@ class BrakingFilter:
         cand = np.concatenate([np.broadcast_to(grid_u, (R, C - 1, grid_u.shape[1])),
                                brake[:, None, :]], axis=1).reshape(R * C, -1)
         Xc = np.repeat(X, C, axis=0)
-        safe = self.safe(Xc, cand, exact=False).reshape(R, C)
+        safe, end = self._held(Xc, cand, exact=False)
+        safe = safe.reshape(R, C)
         none = np.flatnonzero(~safe[:, :-1].any(axis=1))
         if none.size:  # no candidate ends in an admissible cell: test their end points
             rows = (none[:, None] * C + np.arange(C - 1)[None]).ravel()
             safe[none, :-1] = self.safe(Xc[rows], cand[rows]).reshape(none.size, C - 1)
         safe[:, -1] = True
-        end = held_path(self.field_at, Xc, cand, self.brakes.period)[-1]
         V = self._value(end)
         if settle:
             stop = held_path(self.field_at, end, self.brakes.control(end, self.field_at(end)),
@@ -361,6 +376,43 @@ class BrakingFilter:
                    np.asarray(arrays["brake_values"], dtype=float),
                    hard_regions(NavigationProblem.from_dict(problem).unsafe),
                    np.asarray(arrays["brake_parking"]).astype(bool))
+
+
+def free_cells(grid: CellGrid, fields: np.ndarray, admissible: np.ndarray, brakes: Brakes
+               ) -> np.ndarray:
+    """(N,) the cells from which any held control is safe for one period without looking.
+
+    Inside the centres' hull the filter's fields are convex combinations of the centres', so
+    along axis d no held control moves the robot faster than ``s_d = |f_0| + sum_j |f_j|
+    u_max_j`` at the fastest centre it can read (RK4's stage points included): at most
+    ``k_d = ceil(s_d dt / h_d)`` cells in a period ``dt``, first with ``s_d`` the maximum over
+    the box, then over the centres that bound reaches (a second, local pass). A cell whose
+    cells up to ``k_d + 1`` away per axis all lie in the box and are admissible keeps every
+    point of the path (stages included) in admissible cells inside the hull, at least the
+    smallest cell width from any hard set (the cells touching one are not admissible), and
+    ends in an admissible cell: :meth:`BrakingFilter.safe` is then True by its own rule
+    whenever that width exceeds half the longest possible sub-step chord. Empty when it
+    does not."""
+    F = np.asarray(fields, dtype=float)
+    speed = np.abs(F[:, 0, :]) + np.einsum("m,cmn->cn", brakes.u_max, np.abs(F[:, 1:, :]))
+    top = np.max(speed, axis=0)  # (n,)
+    chord = float(np.linalg.norm(top * brakes.period / SUBSTEPS))
+    if not np.all(np.isfinite(top)) or float(np.min(grid.h)) <= 0.5 * chord:
+        return np.zeros(grid.n_cells, dtype=bool)
+    # the centres a path from a cell can read lie within its global reach plus one cell
+    span = tuple(2 * (np.ceil(top * brakes.period / grid.h).astype(np.int64) + 1) + 1)
+    local = np.stack([maximum_filter(speed[:, d].reshape(grid.shape), size=span,
+                                     mode="nearest").ravel() for d in range(grid.n_dims)],
+                     axis=1)  # (N, n)
+    reach = np.ceil(local * brakes.period / grid.h).astype(np.int64) + 1
+    block = np.asarray(admissible, dtype=bool).reshape(grid.shape)
+    free = np.zeros(grid.n_cells, dtype=bool)
+    kinds, which = np.unique(reach, axis=0, return_inverse=True)
+    for k, r in enumerate(kinds):
+        cells = np.flatnonzero(which.ravel() == k)
+        free[cells] = minimum_filter(block, size=tuple(2 * r + 1), mode="constant",
+                                     cval=False).ravel()[cells]
+    return free
 
 
 def braking_cells(regions: list[Any], fields: FieldsFn, grid: CellGrid, brakes: Brakes,

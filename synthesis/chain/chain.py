@@ -287,7 +287,7 @@ def _admissible(rates: UpwindRates, neighbours: np.ndarray, blocked: np.ndarray,
     live = ~blocked if braking is None else ~blocked & ~np.asarray(braking, dtype=bool)
     while True:
         bad_target = outside | ~live[np.maximum(neighbours, 0)]
-        ok = live if braking is not None else live & ~np.any(
+        ok = live.copy() if braking is not None else live & ~np.any(
             (fixed > tol) & bad_target & ~outside, axis=1)
         per_input = []
         for j, inp in enumerate(rates.inputs):

@@ -148,10 +148,9 @@ class CellGrid:
         k = np.clip(k, 0, np.asarray(self.shape) - 1)
         return np.ravel_multi_index(tuple(k.T), self.shape)
 
-    def corners(self, X: np.ndarray, extrapolate: bool = True
-                ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The multilinear stencil between cell centres at the rows of X (R, n): one
-        ``(cells (R,), weights (R,))`` per corner of the 2^n centres around each row. In the
+    def stencil(self, X: np.ndarray, extrapolate: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The multilinear stencil between cell centres at the rows of X (R, n): the flat
+        indices (R, 2^n) of the 2^n centres around each row and their weights (R, 2^n). In the
         outer half cells the weights extrapolate linearly (``extrapolate``) or hold the edge
         centre's value."""
         X = np.asarray(X, dtype=float)
@@ -161,20 +160,23 @@ class CellGrid:
         f = t - i0
         if not extrapolate:
             f = np.clip(f, 0.0, 1.0)
+        offsets, strides = self._stencil_offsets
+        cells = (i0 @ strides)[:, None] + offsets[None, :]
+        # the corners' weights, axis 0 most significant: the outer product of (1 - f, f)
+        weights = np.ones((X.shape[0], 1))
+        for d in range(self.n_dims):
+            pair = np.stack([1.0 - f[:, d], f[:, d]], axis=1)
+            weights = (weights[:, :, None] * pair[:, None, :]).reshape(X.shape[0], 2 << d)
+        return cells, weights
+
+    @cached_property
+    def _stencil_offsets(self) -> tuple[np.ndarray, np.ndarray]:
+        """(2^n,) the corners' flat offsets (axis 0 most significant), (n,) the strides."""
+        n = self.n_dims
+        shape = np.asarray(self.shape)
         strides = np.concatenate([np.cumprod(shape[::-1])[-2::-1], [1]]).astype(np.int64)
-        base = i0 @ strides
-        out = []
-        for corner in range(1 << self.n_dims):
-            w = np.ones(X.shape[0])
-            idx = base.copy()
-            for d in range(self.n_dims):
-                if corner >> (self.n_dims - 1 - d) & 1:
-                    w = w * f[:, d]
-                    idx += strides[d]
-                else:
-                    w = w * (1.0 - f[:, d])
-            out.append((idx, w))
-        return out
+        bits = (np.arange(1 << n)[:, None] >> (n - 1 - np.arange(n))[None, :]) & 1
+        return bits @ strides, strides
 
     def interpolate(self, values: np.ndarray, X: np.ndarray) -> np.ndarray:
         """Multilinear interpolation of per-cell ``values`` (N,) or (N, k) between the cell
@@ -182,11 +184,10 @@ class CellGrid:
         ``scipy.interpolate.RegularGridInterpolator(..., fill_value=None)``, without its
         per-call overhead). Returns (R,) or (R, k)."""
         V = np.asarray(values)
-        out = None
-        for idx, w in self.corners(X):
-            term = V[idx] * (w if V.ndim == 1 else w[:, None])
-            out = term if out is None else out + term
-        return out
+        cells, w = self.stencil(X)
+        if V.ndim == 1:
+            return np.matmul(V[cells][:, None, :], w[:, :, None])[:, 0, 0]
+        return np.matmul(w[:, None, :], V[cells])[:, 0, :]
 
     def neighbours(self) -> np.ndarray:
         """(N, 2n) flat index of the neighbour across each face (:func:`slot` order), -1

@@ -52,13 +52,19 @@ def filled_values(chain: ControlledChain, V: np.ndarray) -> np.ndarray:
 
 def action_scores(chain: ControlledChain, V: np.ndarray) -> np.ndarray:
     """(N, A) ``sum_faces rate (V_target - V_cell)`` of every action; -inf where it is not
-    admissible (on blocked cells only the box faces count, so they can be left)."""
+    admissible (on blocked cells only the box faces count, so they can be left). On viable
+    cells the faces into non-viable cells count for nothing, as in the operator (which drops
+    those rates), so that the greedy step improves the value the evaluation computes."""
     Vf = filled_values(chain, V)
+    live = chain.live
     total = None
     inward = []
     for inp in chain.rates.inputs:
         nb = chain.neighbours[:, inp.slots]
-        gain = np.where(nb >= 0, Vf[np.maximum(nb, 0)] - Vf[:, None], 0.0)  # (N, S)
+        # a viable cell's rates into non-viable cells are dropped by the operator (an allowed
+        # action has them below the rate tolerance): they gain nothing, as in its evaluation
+        into = np.where(live[:, None], (nb >= 0) & live[np.maximum(nb, 0)], nb >= 0)
+        gain = np.where(into, Vf[np.maximum(nb, 0)] - Vf[:, None], 0.0)  # (N, S)
         s = np.einsum("nks,ns->nk", inp.rates, gain)
         total = s if total is None else (total[:, :, None] + s[:, None, :]).reshape(
             s.shape[0], -1)

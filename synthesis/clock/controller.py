@@ -135,9 +135,9 @@ class ClockChainController(FeedbackRecord):
             return table[cells] if table is not None else self.cell_controls(cells, times)
 
         own = g.cell_of(X)
-        U = np.zeros((X.shape[0], self.n_inputs))
-        for cells, w in g.corners(X, extrapolate=False):
-            U += w[:, None] * at(cells, t)
+        cells, w = g.stencil(X, extrapolate=False)
+        corners = at(cells.ravel(), np.repeat(t, cells.shape[1]))
+        U = np.einsum("rc,rcm->rm", w, corners.reshape(*cells.shape, -1))
         ex = self.exact[own]
         if ex.any():
             U[ex] = at(own[ex], t[ex])
