@@ -22,6 +22,7 @@ import pytest
 from densnav.evaluation import evaluate
 from densnav_data.geometry import Box
 from estimation.operators import double_integrator
+from synthesis.chain import build as chain_build
 from synthesis.chain.braking import brakes_for, braking_cells, free_cells, stopping_points
 from synthesis.chain.build import build_chain
 from synthesis.chain.chain import Policy
@@ -218,3 +219,22 @@ def test_greedy_scores_are_the_operators_on_a_braked_chain_with_cross_terms():
         want = QV[a][pos[both]] - QV[actions[0]][pos[both]]
         np.testing.assert_allclose(S[both, a] - S[both, actions[0]], want, rtol=0,
                                    atol=1e-14 * np.abs(want).max())
+
+
+def test_a_chain_given_its_braking_set_skips_the_test_and_is_the_same_chain(monkeypatch):
+    """A bootstrap replicate's chain takes the nominal chain's braking set (the controller's
+    filter keeps the robot in the nominal admissible cells): given it, ``build_chain`` runs
+    no braking test and builds the chain the test would have given."""
+    p = NavigationProblem.from_dict(PILLAR)
+    fields = double_integrator(2, damping=1.0).fields
+    grid = CellGrid.from_cells(p.box, [10, 10, 11, 11])
+    tested = build_chain(p, fields, grid, n_inputs=2)
+
+    def no_test(*args, **kwargs):
+        raise AssertionError("the braking test ran")
+
+    monkeypatch.setattr(chain_build, "braking_cells", no_test)
+    given = build_chain(p, fields, grid, n_inputs=2, braking=tested.braking)
+    np.testing.assert_array_equal(given.live, tested.live)
+    np.testing.assert_array_equal(given.allowed, tested.allowed)
+    np.testing.assert_array_equal(given.fixed, tested.fixed)

@@ -179,12 +179,16 @@ def hold_fractions(region: Any, fields: Any, grid: CellGrid, rates: Any, hold: f
 
 
 def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
-                face_nodes: int = 2, hold: float = 0.0) -> ControlledChain:
+                face_nodes: int = 2, hold: float = 0.0,
+                braking: np.ndarray | None = None) -> ControlledChain:
     """The controlled chain of ``problem`` on ``grid`` for the vector fields ``fields``.
 
     ``hold`` > 0 is the control period of a sampled-data controller: hard sets are then grown
     by the distance the state can travel in one period (:func:`speed_bounds` x hold, per axis),
-    so that no held control reaches them from an admissible cell."""
+    so that no held control reaches them from an admissible cell. ``braking`` (N,) gives the
+    cells the brakes cannot stop before a hard set instead of testing them on ``fields``
+    (another chain's, e.g. the nominal fit's for a bootstrap replicate); it is used only where
+    the system has brakes."""
     lam, reward = discount_and_reward(problem)
     for region in problem.unsafe:
         if getattr(region, "moving", False):
@@ -223,7 +227,12 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
         mask[cells] = hold_action_mask(hard, fields, grid, rates, hold, cells)
     brakes = (brakes_for(rates.principal, grid, problem.equilibrium, u_max,
                          hold if hold > 0 else BRAKE_PERIOD) if hard else None)
-    braking = None if brakes is None else braking_cells(hard, fields, grid, brakes, blocked)
+    if brakes is None:
+        braking = None
+    elif braking is None:
+        braking = braking_cells(hard, fields, grid, brakes, blocked)
+    else:
+        braking = np.asarray(braking, dtype=bool).reshape(grid.n_cells)
     chain = ControlledChain(rates, lam, b, d, blocked, constraints, notes, mask, zone, blocked_by,
                             braking, brakes)
     if braking is not None:

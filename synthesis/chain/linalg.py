@@ -14,8 +14,9 @@ solutions for nonnegative right-hand sides.
   by descending value of the previous policy (``hint``), since the chain mostly moves up its
   value function. The incomplete factors (:data:`ILU_DROP_TOL`) precondition BiCGSTAB, which
   starts from the previous value function when one is given and must reach the relative
-  residual :data:`ITERATIVE_RTOL`, checked on the true residual; if it breaks down, restarted
-  GMRES with the same preconditioner continues from its iterate; a failure of both raises.
+  residual :data:`ITERATIVE_RTOL`, checked on the true residual; if it breaks down or has not
+  converged in :data:`BICGSTAB_MAXITER` iterations, restarted GMRES with the same
+  preconditioner continues from its iterate; a failure of both raises.
   The solves are then exact to that residual (the policy-iteration and LP agreement tests
   hold).
 
@@ -39,7 +40,11 @@ DIRECT_MAX_UNKNOWNS_HIGH_DIM = 4_096
 #: relative residual the iterative solver must reach
 ITERATIVE_RTOL = 1e-11
 ITERATIVE_MAXITER = 2_000
-#: restart length of the GMRES fallback (when BiCGSTAB breaks down)
+#: BiCGSTAB iterations before GMRES takes over: policy iteration's solves on the 4-D force
+#: chains took at most 65; on a mixed policy's operator (a bootstrap replicate's chain, two
+#: atoms per cell) BiCGSTAB stagnated for all 2,000 iterations where GMRES then took 17-116
+BICGSTAB_MAXITER = 300
+#: restart length of the GMRES fallback (when BiCGSTAB breaks down or stagnates)
 GMRES_RESTART = 60
 #: drop tolerance and fill factor of the incomplete LU preconditioner (measured, see the docs)
 ILU_DROP_TOL = 0.3
@@ -124,7 +129,7 @@ class ChainSolver:
             count[0] += 1
 
         x, info = spla.bicgstab(M, rhs, x0=None if x0 is None else np.asarray(x0, float)[p],
-                                rtol=ITERATIVE_RTOL, atol=0.0, maxiter=ITERATIVE_MAXITER,
+                                rtol=ITERATIVE_RTOL, atol=0.0, maxiter=BICGSTAB_MAXITER,
                                 M=prec, callback=tick)
         res = _residual(M, x, rhs)
         if info != 0 or not res <= 1e3 * ITERATIVE_RTOL:

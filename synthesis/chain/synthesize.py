@@ -253,8 +253,10 @@ def synthesize_chain(
         chain = solution.chain
 
         def build_for(f: Callable[[np.ndarray], np.ndarray]) -> ControlledChain:
+            # the controller's braking filter keeps the robot in the nominal admissible cells,
+            # whatever the replicate: its chain keeps the nominal braking set
             return build_chain(problem, f, chain.grid, n_inputs=m, face_nodes=face_nodes,
-                               hold=hold)
+                               hold=hold, braking=chain.braking)
 
         interval = objective_interval(
             build_for, [fields_of(r, problem) for r in replicates],

@@ -76,7 +76,7 @@ def main() -> None:
         fitted = Path(tmp) / "force-fit.npz"
         if "fit" in args.fields:
             densnav("fit", str(DATASET), "--dictionary", "legendre:3", "--out", str(fitted))
-        header = (f"{'problem':15s} {'fields':22s} {'grid':>13s} {'viable':>8s} "
+        header = (f"{'problem':15s} {'fields':24s} {'grid':>13s} {'viable':>8s} "
                   f"{'J predicted':>11s} {'CPU s':>6s} {'wall s':>6s} {'peak MB':>7s} "
                   f"{'GEMM s':>6s} {'ratio':>6s}")
         print(header)
@@ -97,7 +97,7 @@ def main() -> None:
                 grid = re.search(r"\((\d+x\d+x\d+x\d+) cells", text)
                 viable = re.search(r"\(([\d,]+) viable\)", text)
                 value = re.search(r"predicted objective ([-\d.e+]+)", text)
-                print(f"{problem:15s} {label:22s} {grid.group(1) if grid else '?':>13s} "
+                print(f"{problem:15s} {label:24s} {grid.group(1) if grid else '?':>13s} "
                       f"{viable.group(1) if viable else '-':>8s} "
                       f"{value.group(1) if value else '?':>11s} {cpu:6.1f} {wall:6.1f} "
                       f"{peak.group(1) if peak else '?':>7s} {base:6.3f} {cpu / base:6.0f}",

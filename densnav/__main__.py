@@ -1,0 +1,5 @@
+"""``python -m densnav``: the ``densnav`` console script."""
+
+from densnav.cli import main
+
+raise SystemExit(main())
