@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +24,13 @@ from densnav.evaluation import evaluate
 from densnav_data.geometry import Box
 from estimation.operators import double_integrator
 from synthesis.chain import build as chain_build
-from synthesis.chain.braking import brakes_for, braking_cells, free_cells, stopping_points
+from synthesis.chain.braking import (
+    brakes_for,
+    braking_cells,
+    free_cells,
+    hard_regions,
+    stopping_points,
+)
 from synthesis.chain.build import build_chain
 from synthesis.chain.chain import Policy
 from synthesis.chain.grid import CellGrid
@@ -32,6 +39,8 @@ from synthesis.chain.rates import RATE_TOL
 from synthesis.chain.synthesize import synthesize_chain
 from synthesis.problem import NavigationProblem
 from synthesis.regions import parse_region
+
+SUITE = Path(__file__).resolve().parents[1] / "synthesis" / "problems" / "suite"
 
 
 def stopping_distance(v: np.ndarray, a: float) -> np.ndarray:
@@ -238,3 +247,26 @@ def test_a_chain_given_its_braking_set_skips_the_test_and_is_the_same_chain(monk
     np.testing.assert_array_equal(given.live, tested.live)
     np.testing.assert_array_equal(given.allowed, tested.allowed)
     np.testing.assert_array_equal(given.fixed, tested.fixed)
+
+
+def test_without_hard_sets_the_stall_rule_moves_resting_robots_onto_the_target():
+    """A robot with inertia gets the braking filter in a sampled loop even where there is no
+    hard set: from rest a period moves the positions by ``u dt^2 / 2``, below what the
+    multilinear V resolves, so the lookahead holds robots at rest off the target; the stall
+    rule moves them. On ``force-example2`` at 10^2 x 11^2 cells (MuJoCo, 10 rollouts, 60 s)
+    the robots end within a cell of the target instead of about one and a half away, and the
+    objective rises by far more than its Monte-Carlo error (~1e-3)."""
+    p = NavigationProblem.from_toml(SUITE / "force-example2.toml")
+    assert not hard_regions(p.unsafe)
+    ctrl = synthesize_chain(p, double_integrator(2, damping=1.0), cells=[10, 10, 11, 11]
+                            ).controller
+    assert ctrl.brakes is not None
+    bare = copy.copy(ctrl)
+    bare.brakes = None  # the same chain controller and lookahead, no filter
+    runs = [evaluate(p, c, n_rollouts=10, horizon=60.0, reference_rollouts=0, progress=False)
+            for c in (ctrl, bare)]
+    J = [ev.metrics["objective_mc"] for ev in runs]
+    miss = [np.linalg.norm(ev.rollouts.X[:, -1, :2] - [0.5, -0.5], axis=1) for ev in runs]
+    h = 2.0 / 10
+    assert J[0] > J[1] + 0.02
+    assert np.all(miss[0] < 0.5 * np.sqrt(2) * h) and np.all(miss[1] > miss[0].max())

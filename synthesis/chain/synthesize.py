@@ -19,7 +19,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from synthesis.chain.braking import braking_filter, hard_regions
+from synthesis.chain.braking import brakes_for, braking_filter, hard_regions
 from synthesis.chain.build import build_chain, speed_bounds
 from synthesis.chain.chain import ControlledChain, Policy
 from synthesis.chain.controller import ChainController
@@ -286,7 +286,11 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
     parking = chain.recurrent_cells(policy) if hold > 0 else None
     lookahead = _lookahead(chain, parking, solution.evaluation.V, fields, hold)
     still = chain.live & (chain.out_rates(policy).sum(axis=1) <= 0.0)  # the chain rests there
-    brakes = (braking_filter(grid, chain.brakes, chain.live, chain.blocked, fields,
+    # a robot with inertia gets the braking filter in a sampled loop even without hard sets:
+    # its stall rule moves robots the lookahead holds at rest off the chain's parking cells
+    law = chain.brakes if chain.brakes is not None or hold <= 0 else brakes_for(
+        chain.rates.principal, grid, problem.equilibrium, chain.rates.u_max, hold)
+    brakes = (braking_filter(grid, law, chain.live, chain.blocked, fields,
                              filled_values(chain, solution.evaluation.V),
                              hard_regions(problem.unsafe), still) if hold > 0 else None)
     return ChainController(
