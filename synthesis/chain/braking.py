@@ -225,8 +225,6 @@ class BrakingFilter:
         (N,) the chain's value function, filled on blocked cells (scores the fallbacks).
     regions
         The hard sets.
-    parking
-        (N,) the cells the chain's policy rests in (every out-rate zero).
     """
 
     grid: CellGrid
@@ -236,7 +234,6 @@ class BrakingFilter:
     hard: np.ndarray
     values: np.ndarray
     regions: list[Any]
-    parking: np.ndarray
     free: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -286,10 +283,14 @@ class BrakingFilter:
         multilinear V resolves, while the velocity change is read against the neighbouring
         velocity cells. Scored after one more period of braking (:meth:`search` with
         ``settle``), a move is compared with staying at rest where it ends; the robot moves
-        only if that is better. Robots resting on a parking cell of the chain are parked."""
+        only if that is better. A robot resting where V peaks (no rise within a tenth of a
+        cell) is not stalled, wherever it is; resting elsewhere in a cell the chain's policy
+        rests in, it is (the chain rests anywhere in the cell, the held loop can creep to the
+        peak: on ``force-example2`` the robot's own fields' controller, whose target cell the
+        chain rests in exactly, achieved 2.0212 with such cells exempt and 2.0270 without)."""
         ok = self.safe(X, U)
-        # the brakes are needed where the robot rests off a parking cell or U is unsafe
-        need = ~ok | (self.brakes.at_rest(X) & ~self.parking[self.grid.cell_of(X)])
+        # the brakes are needed where the robot rests or U is unsafe
+        need = ~ok | self.brakes.at_rest(X)
         brake = np.zeros_like(U)
         brake[need] = self.brakes.control(X[need], self.field_at(X[need]))
         stall = ok & need & np.all(np.abs(U - brake) <= STALL_U * self.brakes.u_max, axis=1)
@@ -353,7 +354,6 @@ class BrakingFilter:
         b = self.brakes
         return {"brake_fields": self.fields, "brake_admissible": self.admissible.astype(np.uint8),
                 "brake_hard": self.hard.astype(np.uint8), "brake_values": self.values,
-                "brake_parking": self.parking.astype(np.uint8),
                 "brake_axes": b.axes,
                 "brake_rest": b.rest, "brake_u_max": b.u_max, "brake_tol": b.tol,
                 "brake_period": np.array([b.period])}
@@ -374,8 +374,7 @@ class BrakingFilter:
                    np.asarray(arrays["brake_admissible"]).astype(bool),
                    np.asarray(arrays["brake_hard"]).astype(bool),
                    np.asarray(arrays["brake_values"], dtype=float),
-                   hard_regions(NavigationProblem.from_dict(problem).unsafe),
-                   np.asarray(arrays["brake_parking"]).astype(bool))
+                   hard_regions(NavigationProblem.from_dict(problem).unsafe))
 
 
 def free_cells(grid: CellGrid, fields: np.ndarray, admissible: np.ndarray, brakes: Brakes
@@ -458,16 +457,16 @@ def _inside(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def braking_filter(grid: CellGrid, brakes: Brakes | None, live: np.ndarray, blocked: np.ndarray,
-                   fields: FieldsFn, values: np.ndarray, regions: list[Any],
-                   parking: np.ndarray) -> BrakingFilter | None:
+                   fields: FieldsFn, values: np.ndarray, regions: list[Any]
+                   ) -> BrakingFilter | None:
     """The closed-loop filter of a chain with ``brakes`` (None without): the model's fields at
     every cell centre, the chain's viable cells as the admissible ones, ``blocked`` (the cells
     touching a hard set) as the ones a held path must miss, ``values`` (N,) the filled value
-    function, ``parking`` (N,) the cells the policy rests in."""
+    function."""
     if brakes is None:
         return None
     F = np.concatenate([np.asarray(fields(grid.centres(c)), dtype=float)
                         for c in grid.chunks(1)])
     return BrakingFilter(grid, brakes, F, np.asarray(live, dtype=bool),
                          np.asarray(blocked, dtype=bool), np.asarray(values, dtype=float),
-                         list(regions), np.asarray(parking, dtype=bool))
+                         list(regions))

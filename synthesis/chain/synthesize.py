@@ -285,14 +285,13 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
             "operators": getattr(operators, "name", type(operators).__name__)}
     parking = chain.recurrent_cells(policy) if hold > 0 else None
     lookahead = _lookahead(chain, parking, solution.evaluation.V, fields, hold)
-    still = chain.live & (chain.out_rates(policy).sum(axis=1) <= 0.0)  # the chain rests there
     # a robot with inertia gets the braking filter in a sampled loop even without hard sets:
-    # its stall rule moves robots the lookahead holds at rest off the chain's parking cells
+    # its stall rule moves the robots the lookahead holds at rest below V's peak
     law = chain.brakes if chain.brakes is not None or hold <= 0 else brakes_for(
         chain.rates.principal, grid, problem.equilibrium, chain.rates.u_max, hold)
     brakes = (braking_filter(grid, law, chain.live, chain.blocked, fields,
                              filled_values(chain, solution.evaluation.V),
-                             hard_regions(problem.unsafe), still) if hold > 0 else None)
+                             hard_regions(problem.unsafe)) if hold > 0 else None)
     return ChainController(
         grid, chain.controls(policy), chain.rates.u_max, value=solution.evaluation.V,
         occupancy=solution.evaluation.rho,
