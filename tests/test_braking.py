@@ -23,8 +23,12 @@ import pytest
 from densnav.evaluation import evaluate
 from densnav_data.geometry import Box
 from estimation.operators import double_integrator
+from synthesis.chain import braking
 from synthesis.chain import build as chain_build
 from synthesis.chain.braking import (
+    LEVELS,
+    STALL_MEMO,
+    BrakingFilter,
     brakes_for,
     braking_cells,
     free_cells,
@@ -270,3 +274,42 @@ def test_without_hard_sets_the_stall_rule_moves_resting_robots_onto_the_target()
     h = 2.0 / 10
     assert J[0] > J[1] + 0.02
     assert np.all(miss[0] < 0.5 * np.sqrt(2) * h) and np.all(miss[1] > miss[0].max())
+
+
+def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
+    """The filter remembers its stall searches per state (on the suite grid a robot the search
+    keeps at rest is at the same state next period: 95 % of the searches repeat): the MuJoCo
+    rollouts are the same to the bit with and without the memory, and a state seen before is
+    answered from it, with the control a fresh filter computes."""
+    p = NavigationProblem.from_toml(SUITE / "force-example2.toml")
+    seen = []
+    search = BrakingFilter.search
+
+    def recorded(self, X, brake, settle, levels=LEVELS):
+        if settle:
+            seen.append(X.copy())
+        return search(self, X, brake, settle, levels)
+
+    monkeypatch.setattr(BrakingFilter, "search", recorded)
+
+    def controller():
+        return synthesize_chain(p, double_integrator(2, damping=1.0),
+                                cells=[10, 10, 11, 11]).controller
+
+    runs = []
+    for memo in (STALL_MEMO, 0):
+        monkeypatch.setattr(braking, "STALL_MEMO", memo)
+        ctrl = controller()
+        ev = evaluate(p, ctrl, n_rollouts=6, horizon=60.0, reference_rollouts=0,
+                      progress=False)
+        runs.append((ctrl, ev.rollouts.X, ev.rollouts.U))
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    np.testing.assert_array_equal(runs[0][2], runs[1][2])
+    monkeypatch.setattr(braking, "STALL_MEMO", STALL_MEMO)
+    stalled = np.concatenate(seen)
+    assert stalled.shape[0] > 0
+    seen.clear()
+    remembered = runs[0][0](stalled)
+    assert not seen  # every stalled state was answered from memory
+    np.testing.assert_array_equal(remembered, controller()(stalled))
+    assert seen  # a fresh filter searched them

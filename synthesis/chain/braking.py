@@ -52,6 +52,8 @@ LEVELS = 9
 STALL_LEVELS = 3
 #: a control within this fraction of u_max of the brakes' holds a resting robot at rest
 STALL_U = 1.0 / 16
+#: stalled states whose search result the filter remembers
+STALL_MEMO = 1 << 16
 #: points per chunk of the corner simulation
 CHUNK = 1 << 17
 
@@ -235,6 +237,7 @@ class BrakingFilter:
     values: np.ndarray
     regions: list[Any]
     free: np.ndarray = field(init=False, repr=False)
+    _stall_memo: dict[bytes, np.ndarray] = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.free = free_cells(self.grid, self.fields, self.admissible, self.brakes)
@@ -296,11 +299,30 @@ class BrakingFilter:
         stall = ok & need & np.all(np.abs(U - brake) <= STALL_U * self.brakes.u_max, axis=1)
         stall[stall] = self._uphill(X[stall])
         out = U.copy()
-        for rows, settle, levels in ((np.flatnonzero(~ok), False, LEVELS),
-                                     (np.flatnonzero(stall), True, STALL_LEVELS)):
-            if rows.size:
-                out[rows] = self.search(X[rows], brake[rows], settle, levels)
+        unsafe, stalled = np.flatnonzero(~ok), np.flatnonzero(stall)
+        if unsafe.size:
+            out[unsafe] = self.search(X[unsafe], brake[unsafe], False, LEVELS)
+        if stalled.size:
+            out[stalled] = self._stall_controls(X[stalled], brake[stalled])
         return out
+
+    def _stall_controls(self, X: np.ndarray, brake: np.ndarray) -> np.ndarray:
+        """:meth:`search` with ``settle`` for stalled robots, remembered per state: a robot the
+        search keeps at rest is at the very same state next period (95 % of the searches on
+        ``force-example2`` repeat one done before), and the answer is a function of the state
+        alone (``brake`` is the brakes' control there). At most :data:`STALL_MEMO` states are
+        kept; the memory is emptied when full (0: no memory)."""
+        if STALL_MEMO <= 0:
+            return self.search(X, brake, True, STALL_LEVELS)
+        keys = [x.tobytes() for x in np.ascontiguousarray(X, dtype=float)]
+        todo = [i for i, k in enumerate(keys) if k not in self._stall_memo]
+        if todo:
+            found = self.search(X[todo], brake[todo], True, STALL_LEVELS)
+            if len(self._stall_memo) + len(todo) > STALL_MEMO:
+                self._stall_memo.clear()
+            for i, u in zip(todo, found, strict=True):
+                self._stall_memo[keys[i]] = u
+        return np.stack([self._stall_memo[k] for k in keys])
 
     def search(self, X: np.ndarray, brake: np.ndarray, settle: bool, levels: int = LEVELS
                ) -> np.ndarray:
