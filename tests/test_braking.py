@@ -297,14 +297,15 @@ def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
                                 cells=[10, 10, 11, 11]).controller
 
     runs = []
-    for memo in (STALL_MEMO, 0):
+    for memo in (STALL_MEMO, 0, 3):  # 3: the memory fills and is emptied again and again
         monkeypatch.setattr(braking, "STALL_MEMO", memo)
         ctrl = controller()
         ev = evaluate(p, ctrl, n_rollouts=6, horizon=60.0, reference_rollouts=0,
                       progress=False)
         runs.append((ctrl, ev.rollouts.X, ev.rollouts.U))
-    np.testing.assert_array_equal(runs[0][1], runs[1][1])
-    np.testing.assert_array_equal(runs[0][2], runs[1][2])
+    for other in runs[1:]:
+        np.testing.assert_array_equal(runs[0][1], other[1])
+        np.testing.assert_array_equal(runs[0][2], other[2])
     monkeypatch.setattr(braking, "STALL_MEMO", STALL_MEMO)
     stalled = np.concatenate(seen)
     assert stalled.shape[0] > 0
@@ -313,3 +314,8 @@ def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
     assert not seen  # every stalled state was answered from memory
     np.testing.assert_array_equal(remembered, controller()(stalled))
     assert seen  # a fresh filter searched them
+    # a batch of remembered and new states that overflows the memory (emptied mid-call)
+    monkeypatch.setattr(braking, "STALL_MEMO", 2)
+    small = controller()
+    small(stalled[:2])
+    np.testing.assert_array_equal(small(stalled[:4]), remembered[:4])

@@ -315,14 +315,21 @@ class BrakingFilter:
         if STALL_MEMO <= 0:
             return self.search(X, brake, True, STALL_LEVELS)
         keys = [x.tobytes() for x in np.ascontiguousarray(X, dtype=float)]
-        todo = [i for i, k in enumerate(keys) if k not in self._stall_memo]
+        out = np.empty_like(brake)
+        todo = []
+        for i, k in enumerate(keys):
+            known = self._stall_memo.get(k)
+            if known is None:
+                todo.append(i)
+            else:
+                out[i] = known
         if todo:
-            found = self.search(X[todo], brake[todo], True, STALL_LEVELS)
+            out[todo] = self.search(X[todo], brake[todo], True, STALL_LEVELS)
             if len(self._stall_memo) + len(todo) > STALL_MEMO:
                 self._stall_memo.clear()
-            for i, u in zip(todo, found, strict=True):
-                self._stall_memo[keys[i]] = u
-        return np.stack([self._stall_memo[k] for k in keys])
+            for i in todo:
+                self._stall_memo[keys[i]] = out[i].copy()
+        return out
 
     def search(self, X: np.ndarray, brake: np.ndarray, settle: bool, levels: int = LEVELS
                ) -> np.ndarray:
