@@ -1,4 +1,5 @@
-"""Deterministic hard-set viability for the force robot (``synthesis/chain/braking.py``).
+"""Deterministic hard-set viability for the force robot (``synthesis/chain/braking.py``) and
+the closed-loop braking filter (``synthesis/chain/braking_filter.py``).
 
 For ``q'' = u - q'`` braking with ``u = -a sign(v)`` (a = u_max) from ``v > 0`` gives
 ``v(t) = (v + a) e^{-t} - a``, at rest at ``t* = ln(1 + v / a)``, after
@@ -23,18 +24,10 @@ import pytest
 from densnav.evaluation import evaluate
 from densnav_data.geometry import Box
 from estimation.operators import double_integrator
-from synthesis.chain import braking
+from synthesis.chain import braking_filter
 from synthesis.chain import build as chain_build
-from synthesis.chain.braking import (
-    LEVELS,
-    STALL_MEMO,
-    BrakingFilter,
-    brakes_for,
-    braking_cells,
-    free_cells,
-    hard_regions,
-    stopping_points,
-)
+from synthesis.chain.braking import brakes_for, braking_cells, hard_regions, stopping_points
+from synthesis.chain.braking_filter import LEVELS, STALL_MEMO, BrakingFilter, free_cells
 from synthesis.chain.build import build_chain
 from synthesis.chain.chain import Policy
 from synthesis.chain.grid import CellGrid
@@ -298,7 +291,7 @@ def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
 
     runs = []
     for memo in (STALL_MEMO, 0, 3):  # 3: the memory fills and is emptied again and again
-        monkeypatch.setattr(braking, "STALL_MEMO", memo)
+        monkeypatch.setattr(braking_filter, "STALL_MEMO", memo)
         ctrl = controller()
         ev = evaluate(p, ctrl, n_rollouts=6, horizon=60.0, reference_rollouts=0,
                       progress=False)
@@ -306,7 +299,7 @@ def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
     for other in runs[1:]:
         np.testing.assert_array_equal(runs[0][1], other[1])
         np.testing.assert_array_equal(runs[0][2], other[2])
-    monkeypatch.setattr(braking, "STALL_MEMO", STALL_MEMO)
+    monkeypatch.setattr(braking_filter, "STALL_MEMO", STALL_MEMO)
     stalled = np.concatenate(seen)
     assert stalled.shape[0] > 0
     seen.clear()
@@ -315,7 +308,7 @@ def test_remembered_stall_searches_give_the_same_rollouts(monkeypatch):
     np.testing.assert_array_equal(remembered, controller()(stalled))
     assert seen  # a fresh filter searched them
     # a batch of remembered and new states that overflows the memory (emptied mid-call)
-    monkeypatch.setattr(braking, "STALL_MEMO", 2)
+    monkeypatch.setattr(braking_filter, "STALL_MEMO", 2)
     small = controller()
     small(stalled[:2])
     np.testing.assert_array_equal(small(stalled[:4]), remembered[:4])

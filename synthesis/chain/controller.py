@@ -14,7 +14,7 @@ and saturated at u_max. A sampled controller (``hold`` > 0, the control period i
 synthesised for) holds, near hard sets and parking cells, the control whose end point after
 one period is best for V (:mod:`synthesis.chain.lookahead`); for a robot with inertia near a
 hard set, a held control that would leave the braking-admissible cells is replaced by the
-brakes (:class:`synthesis.chain.braking.BrakingFilter`). The artifact kind is
+brakes (:class:`synthesis.chain.braking_filter.BrakingFilter`). The artifact kind is
 ``"chain_controller"``.
 """
 
@@ -29,7 +29,7 @@ import numpy as np
 from densnav_data.artifact import Artifact, write_artifact
 from densnav_data.errors import DensnavError
 from synthesis.actuation import saturate
-from synthesis.chain.braking import BrakingFilter
+from synthesis.chain.braking_filter import BrakingFilter
 from synthesis.chain.grid import CellGrid
 from synthesis.chain.lookahead import Lookahead
 from synthesis.feedback import FeedbackRecord

@@ -19,7 +19,8 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from synthesis.chain.braking import brakes_for, braking_filter, hard_regions
+from synthesis.chain.braking import brakes_for, hard_regions
+from synthesis.chain.braking_filter import braking_filter
 from synthesis.chain.build import build_chain, speed_bounds
 from synthesis.chain.chain import ControlledChain, Policy
 from synthesis.chain.controller import ChainController
