@@ -225,9 +225,11 @@ def build_chain(problem: Any, fields: Any, grid: CellGrid, *, n_inputs: int,
         cells = np.flatnonzero(zone)
         mask = np.ones((grid.n_cells, A), dtype=bool)
         mask[cells] = hold_action_mask(hard, fields, grid, rates, hold, cells)
-    brakes = (brakes_for(rates.principal, grid, problem.equilibrium, u_max,
-                         hold if hold > 0 else BRAKE_PERIOD) if hard else None)
-    if brakes is None:
+    # the braking law of a robot with inertia (None where every axis has an input): the
+    # viability test below with hard sets, the closed-loop filter's brakes in any case
+    brakes = brakes_for(rates.principal, grid, problem.equilibrium, u_max,
+                        hold if hold > 0 else BRAKE_PERIOD)
+    if brakes is None or not hard:
         braking = None
     elif braking is None:
         braking = braking_cells(hard, fields, grid, brakes, blocked)

@@ -100,7 +100,7 @@ class ControlledChain:
     hold_zone: np.ndarray | None = None  # cells whose actions the hold restricts
     blocked_by: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (set, its cells)
     braking: np.ndarray | None = None  # (N,) cells the brakes cannot keep off a hard set
-    brakes: Brakes | None = None  # the braking law that decided ``braking``
+    brakes: Brakes | None = None  # a robot with inertia's braking law (decided ``braking``)
 
     def __post_init__(self) -> None:
         if not self.discount > 0:

@@ -12,10 +12,10 @@ cells), the value function V and the occupancy rho. In the continuum the control
 
 and saturated at u_max. A sampled controller (``hold`` > 0, the control period it was
 synthesised for) holds, near hard sets and parking cells, the control whose end point after
-one period is best for V (:mod:`synthesis.chain.lookahead`); for a robot with inertia near a
-hard set, a held control that would leave the braking-admissible cells is replaced by the
-brakes (:class:`synthesis.chain.braking_filter.BrakingFilter`). The artifact kind is
-``"chain_controller"``.
+one period is best for V (:mod:`synthesis.chain.lookahead`); for a robot with inertia, a held
+control that would leave the braking-admissible cells is replaced by the brakes, and a robot
+held at rest below V's peak is moved (:class:`synthesis.chain.braking_filter.BrakingFilter`).
+The artifact kind is ``"chain_controller"``.
 """
 
 from __future__ import annotations

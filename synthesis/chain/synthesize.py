@@ -19,7 +19,7 @@ import numpy as np
 
 from densnav_data.errors import DensnavError
 from densnav_data.provenance import provenance
-from synthesis.chain.braking import brakes_for, hard_regions
+from synthesis.chain.braking import hard_regions
 from synthesis.chain.braking_filter import braking_filter
 from synthesis.chain.build import build_chain, speed_bounds
 from synthesis.chain.chain import ControlledChain, Policy
@@ -288,9 +288,7 @@ def _controller(problem: Any, operators: Any, fields: Callable, solution: ChainS
     lookahead = _lookahead(chain, parking, solution.evaluation.V, fields, hold)
     # a robot with inertia gets the braking filter in a sampled loop even without hard sets:
     # its stall rule moves the robots the lookahead holds at rest below V's peak
-    law = chain.brakes if chain.brakes is not None or hold <= 0 else brakes_for(
-        chain.rates.principal, grid, problem.equilibrium, chain.rates.u_max, hold)
-    brakes = (braking_filter(grid, law, chain.live, chain.blocked, fields,
+    brakes = (braking_filter(grid, chain.brakes, chain.live, chain.blocked, fields,
                              filled_values(chain, solution.evaluation.V),
                              hard_regions(problem.unsafe)) if hold > 0 else None)
     return ChainController(
